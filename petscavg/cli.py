@@ -1,0 +1,129 @@
+"""The command-line run: options -> shapes -> multilevel averaging -> output.
+
+User mistakes (:class:`UserError`) are found on every rank before any collective work, or
+agreed on collectively, and end the run with one line on stderr and exit status 2.  A solver
+failure ends with exit status 3.  Anything else is a bug: its traceback is printed and MPI is
+aborted so that no rank waits forever.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+import traceback
+
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from .errors import ConvergenceError, UserError
+
+log = logging.getLogger("petscavg")
+
+
+def configure_logging(rank: int) -> None:
+    """Rank 0 logs at INFO to stdout, the other ranks only warnings."""
+    handler = logging.StreamHandler(sys.stdout if rank == 0 else sys.stderr)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    root = logging.getLogger("petscavg")
+    root.handlers[:] = [handler]
+    root.setLevel(logging.INFO if rank == 0 else logging.WARNING)
+    root.propagate = False
+
+
+def agree(comm, error: Exception | None) -> None:
+    """Collective: if any rank failed, raise the first failure's error on every rank."""
+    message = f"{error}" if error is not None else ""
+    kind = type(error).__name__ if error is not None else ""
+    failures = comm.allgather((kind, message))
+    for kind, message in failures:
+        if kind:
+            if kind == "UserError":
+                raise UserError(message)
+            raise RuntimeError(message)
+
+
+def load_shapes(params, comm) -> list:
+    """The input shapes, as MaskShape objects, checked collectively.  Collective."""
+    from .shapes import GENERATORS, generated_shape
+
+    shapes, error = [], None
+    try:
+        specs = params.shape_list()
+        resolution = params.resolution or 2**params.level + 1
+        generated = [s for s in specs if s.partition(":")[0] in GENERATORS]
+        files = [s for s in specs if s.partition(":")[0] not in GENERATORS]
+        if generated and files:
+            raise UserError("mix of generated shapes and files: give one kind")
+        if generated:
+            shapes = [generated_shape(s, resolution) for s in specs]
+        else:
+            from .readers import expand_inputs, read_shapes
+
+            shapes = read_shapes(expand_inputs(files), resolution=resolution)
+        dims = {s.dim for s in shapes}
+        if len(dims) > 1:
+            raise UserError("inputs mix 2D and 3D shapes")
+        if len(shapes) < 1:
+            raise UserError("no input shapes")
+        params.weights_for(len(shapes))
+        if shapes[0].dim == 3 and params.level > 9:
+            raise UserError(f"-level {params.level}: 3D grids finer than 513^3 exceed "
+                            "PETSc's 32-bit indices")
+    except UserError as exc:
+        error = exc
+    except Exception as exc:  # an unreadable file may fail in a library: still one line
+        error = UserError(f"reading the inputs failed: {exc}")
+    agree(comm, error)
+    return shapes
+
+
+def run(files: list[str], want_help: bool) -> int:
+    comm = PETSc.COMM_WORLD
+    mpi = comm.tompi4py()
+    configure_logging(mpi.rank)
+    from .options import read_parameters, usage
+
+    if want_help:
+        if mpi.rank == 0:
+            print(usage())
+        return 0
+    t0 = time.perf_counter()
+    averager = None
+    try:
+        params = read_parameters(files)
+        params.validate()
+        shapes = load_shapes(params, mpi)
+        from .multilevel import Averager
+        from . import output
+        import os
+
+        log.info(f"petscavg: {len(shapes)} shapes ({shapes[0].dim}D), levels "
+                 f"{params.coarse_level}..{params.level} ({2**params.level + 1}^"
+                 f"{shapes[0].dim}), {mpi.size} ranks, output {params.outdir}")
+        averager = Averager(params, shapes, comm)
+        summary = averager.run(write=True)
+        summary["complete"] = True
+        output.write_summary(os.path.join(params.outdir, "summary.json"), summary, mpi)
+        if params.figures:
+            from . import figures
+
+            figures.write_figures(params.outdir, mpi)
+        log.info(f"done in {time.perf_counter() - t0:.1f} s: {params.outdir}")
+        return 0
+    except UserError as exc:
+        sys.stderr.write(f"petscavg: error: {exc}\n")
+        sys.stderr.flush()
+        return 2
+    except ConvergenceError as exc:
+        sys.stderr.write(f"petscavg: solver failure: {exc}\n")
+        sys.stderr.flush()
+        return 3
+    except Exception:
+        traceback.print_exc()
+        sys.stderr.flush()
+        mpi.Abort(1)
+        return 1
+    finally:
+        if averager is not None:
+            averager.destroy()

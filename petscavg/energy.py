@@ -1,0 +1,177 @@
+"""The discrete energy (4.2) on one level and its derivatives.
+
+    E[V, (u_i)] = sum_i ( lambda_i W_i[u_i] + gamma / n F_i[u_i, V] ) + mu L[V]
+
+    W_i = sum_q w_q ((1 - delta) chi_i + delta)(x_q) W(I + D u_i(x_q))          (2.1), section 4
+    F_i = 1/eps sum_q w_q [ V(Phi_i(x_q))^2 (1 - v_i(x_q))^2 + v_i(x_q)^2 (1 - V(Phi_i(x_q)))^2 ]
+    L   = eps V^T K V + 1/(4 eps) (V - 1)^T M (V - 1)
+
+with Q1 functions, the 2-point Gauss rule per direction on the reference grid, and V extended
+by 1 outside Omega.  lambda_i = 1/n gives (4.2); other weights give the weighted average of
+section 8 (weights on the elastic energy only, gamma/n on the mismatch, as in the paper).
+
+V enters only through V o Phi_i at the same quadrature points in both half-steps, so the
+v-step (``vsystem``) is the exact minimiser of the very energy the deformation step descends.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from .composition import BoxGather
+from .grid import Level
+from .kernels import assembly
+
+
+@dataclass
+class ShapeEnergy:
+    """Energy terms of one shape: W (elastic), F (mismatch, with 1/eps), min det D Phi."""
+
+    elastic: float
+    mismatch: float
+    min_det: float
+
+
+class LevelProblem:
+    """Fixed inputs (v_i, chi_i) on one level and the energy as a function of V and u_i.
+
+    Collective on the level's communicator.
+    """
+
+    def __init__(self, level: Level, params, input_fields: list, mask_fields: list):
+        self.level = level
+        self.params = params
+        self.n_shapes = len(input_fields)
+        self.eps = params.eps_factor * level.h
+        self.material = (params.a1, params.a2, params.a3, params.p, params.q, params.r,
+                         params.s)
+        self.weights = np.asarray(params.weights_for(self.n_shapes))
+        self.va, self.vb, self.omega = [], [], []
+        for v_i, chi_i in zip(input_fields, mask_fields):
+            vq = assembly.cell_values(level.ghosted(v_i), level.corner, level.N)
+            self.va.append((1.0 - vq) ** 2)
+            self.vb.append(vq**2)
+            if params.homogeneous:
+                self.omega.append(np.ones_like(vq))
+            else:
+                cq = assembly.cell_values(level.ghosted(chi_i), level.corner, level.N)
+                self.omega.append((1.0 - params.delta) * cq + params.delta)
+        self.gathers = [BoxGather(level) for _ in range(self.n_shapes)]
+        mu, eps = params.mu, self.eps
+        self.length_matrix = level.stiffness().copy()
+        self.length_matrix.scale(mu * eps)
+        self.length_matrix.axpy(mu / (4.0 * eps), level.mass())
+        self._ones = level.da.createGlobalVec()
+        self._ones.set(1.0)
+        self._m1 = level.da.createGlobalVec()
+        level.mass().mult(self._ones, self._m1)
+
+    @property
+    def mismatch_factor(self) -> float:
+        """gamma / n: weight of each F_i in (4.2)."""
+        return self.params.gamma / self.n_shapes
+
+    # -----------------------------------------------------------------------------------------
+
+    def _box_values(self, i: int, ug: np.ndarray, V: PETSc.Vec):
+        lev = self.level
+        lo, hi = assembly.target_bounds(ug, lev.corner, lev.x0, lev.xq, lev.N, lev.dim,
+                                        lev.h, lev.n)
+        lo, shape = self.gathers[i].box(lo, hi)
+        return self.gathers[i].gather(V), lo, shape
+
+    def shape_energy(self, i: int, u: PETSc.Vec, V: PETSc.Vec,
+                     grad: PETSc.Vec | None = None) -> ShapeEnergy:
+        """W_i, F_i and min det for displacement u; if grad is given, set it to
+        d/du (lambda_i W_i + gamma/n F_i).  Collective."""
+        lev = self.level
+        ug = lev.ghosted(u, dof=lev.dim)
+        vbox, lo, shape = self._box_values(i, ug, V)
+        want = grad is not None
+        g = np.zeros((lev.num_ghost, lev.dim, 2)) if want else np.zeros((1, lev.dim, 2))
+        w, f, mindet = assembly.shape_energy(
+            ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, lev.dN, self.omega[i],
+            self.va[i], self.vb[i], vbox, lo, shape, lev.dim, lev.h, lev.n,
+            self.material, want, g)
+        comm = lev.comm.tompi4py()
+        w, f = comm.allreduce(np.array([w, f]), op=MPI.SUM)
+        mindet = comm.allreduce(mindet, op=MPI.MIN)
+        if want:
+            combined = self.weights[i] * g[:, :, 0] + self.mismatch_factor / self.eps * g[:, :, 1]
+            loc = lev.dav.getLocalVec()
+            loc.setArray(combined.ravel())
+            grad.set(0.0)
+            lev.dav.localToGlobal(loc, grad, addv=PETSc.InsertMode.ADD_VALUES)
+            lev.dav.restoreLocalVec(loc)
+        return ShapeEnergy(float(w), float(f) / self.eps, float(mindet))
+
+    def length(self, V: PETSc.Vec) -> float:
+        """L[V] (without the factor mu).  Collective."""
+        lev, eps = self.level, self.eps
+        kv = V.duplicate()
+        lev.stiffness().mult(V, kv)
+        dv = V.copy()
+        dv.axpy(-1.0, self._ones)
+        mv = V.duplicate()
+        lev.mass().mult(dv, mv)
+        value = eps * V.dot(kv) + mv.dot(dv) / (4.0 * eps)
+        for vec in (kv, dv, mv):
+            vec.destroy()
+        return float(value)
+
+    def total(self, terms: list[ShapeEnergy], length: float) -> float:
+        """The total energy (4.2) from its terms."""
+        elastic = sum(w * t.elastic for w, t in zip(self.weights, terms))
+        mismatch = self.mismatch_factor * sum(t.mismatch for t in terms)
+        return float(elastic + mismatch + self.params.mu * length)
+
+    # -----------------------------------------------------------------------------------------
+
+    def create_vsystem(self) -> tuple[PETSc.Mat, PETSc.Vec]:
+        """Matrix and right-hand side for :meth:`vsystem`.  Collective."""
+        return self.length_matrix.duplicate(copy=True), self.level.da.createGlobalVec()
+
+    def vsystem(self, displacements: list, A: PETSc.Mat, b: PETSc.Vec) -> None:
+        """Assemble the SPD system A V = b whose solution minimises E over V:
+
+            A = sum_i gamma/(n eps) P_i^T D_i P_i + mu (eps K + M / (4 eps)),
+            b = sum_i gamma/(n eps) P_i^T (w v_i^2) + mu / (4 eps) M 1,
+
+        D_i = diag(w_q ((1 - v_i)^2 + v_i^2)), P_i the Q1 interpolation at Phi_i(x_q).
+        Collective.
+        """
+        lev = self.level
+        d = lev.dim
+        # start from mu (eps K + M / 4 eps): it has the full stencil pattern, so the mismatch
+        # terms below only add into existing entries
+        self.length_matrix.copy(A, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+        b.set(0.0)
+        scale = self.mismatch_factor / self.eps
+        for i, u in enumerate(displacements):
+            ug = lev.ghosted(u, dof=d)
+            lo, hi = assembly.target_bounds(ug, lev.corner, lev.x0, lev.xq, lev.N, d,
+                                            lev.h, lev.n)
+            if np.any(hi < lo):
+                continue
+            shape = hi - lo + 1
+            stencil = np.zeros((int(np.prod(shape)), 3**d))
+            rhs = np.zeros(int(np.prod(shape)))
+            assembly.mismatch_system(ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N,
+                                     self.va[i], self.vb[i], lo, shape, d, lev.h, lev.n,
+                                     scale, stencil, rhs)
+            lev.add_stencil(A, lo, shape, stencil)
+            rows = lev.petsc_index(lev.box_nodes(lo, shape)).astype(PETSc.IntType)
+            b.setValues(rows, rhs, addv=PETSc.InsertMode.ADD_VALUES)
+        A.assemble()
+        b.assemble()
+        b.axpy(self.params.mu / (4.0 * self.eps), self._m1)
+
+    def destroy(self) -> None:
+        for g in self.gathers:
+            g.destroy()
+        for obj in (self.length_matrix, self._ones, self._m1):
+            obj.destroy()

@@ -1,0 +1,223 @@
+"""Grid levels: DMDA structured grids on Omega = [0, 1]^d with 2^l + 1 nodes per direction.
+
+A :class:`Level` owns the DMDAs of one level (dof 1 for phase fields, dof d for displacements,
+box stencil of width 1, same parallel layout), the Q1/Gauss quadrature on the cells this rank
+owns (a cell belongs to the rank that owns its lowest corner), the Q1 mass and stiffness
+matrices, and the map from natural grid indices to PETSc's global numbering.  The hierarchy is
+built by DMDA refinement, so that ``createInterpolation`` between neighbouring levels is the
+exact Q1 prolongation.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+from petsc4py import PETSc
+
+from .kernels.quadrature import corners, gauss_rule, q1_basis, reference_matrices
+
+
+def stencil_offsets(dim: int) -> np.ndarray:
+    """The 3^d neighbour offsets (3^d, d); offset o has index sum_k (o_k + 1) 3^k."""
+    o = np.arange(3**dim)
+    return np.stack([(o // 3**k) % 3 - 1 for k in range(dim)], axis=1)
+
+
+class Level:
+    """One grid level.  Collective on creation (``comm`` of the DMDA)."""
+
+    def __init__(self, da: PETSc.DMDA, level: int):
+        self.da = da
+        self.comm = da.getComm()
+        self.dim = da.getDim()
+        self.level = level
+        self.n = 2**level + 1
+        self.h = 1.0 / 2**level
+        sizes = da.getSizes()
+        if any(s != self.n for s in sizes):
+            raise ValueError(f"DMDA sizes {sizes} do not match level {level}")
+        self.dav = da.duplicate(dof=self.dim)
+        d = self.dim
+        self.ranges = da.getRanges()  # owned nodes per direction, x, y, z order
+        self.ghost_ranges = da.getGhostRanges()
+        self.owned_shape = tuple(e - s for s, e in self.ranges)  # x, y, z order
+        self.ghost_shape = tuple(e - s for s, e in self.ghost_ranges)
+        self.num_ghost = int(np.prod(self.ghost_shape))
+
+        # owned cells and their corners (flat index into the ghosted local array, x fastest)
+        cell_ranges = [(s, min(e, self.n - 1)) for s, e in self.ranges]
+        axes = [np.arange(s, e) for s, e in cell_ranges]
+        grids = np.meshgrid(*axes[::-1], indexing="ij")[::-1]  # C order (z, y, x) of cells
+        cell_idx = np.stack([g.ravel() for g in grids], axis=1)  # (ncell, d) x, y, z
+        self.cell_index = cell_idx
+        self.num_cells = cell_idx.shape[0]
+        self.cell_shape = tuple(e - s for s, e in cell_ranges)  # x, y, z order
+        cs = corners(d)
+        gs = np.array([s for s, _ in self.ghost_ranges])
+        gstride = np.cumprod([1] + list(self.ghost_shape[:-1]))
+        rel = cell_idx[:, None, :] + cs[None, :, :] - gs  # (ncell, nc, d)
+        self.corner = np.ascontiguousarray((rel * gstride).sum(axis=2), dtype=np.int64)
+        self.x0 = cell_idx.astype(float) * self.h
+
+        # quadrature on the unit cell, scaled to cells of width h
+        xq, wq = gauss_rule(d)
+        N, dN = q1_basis(xq)
+        self.xq = xq * self.h
+        self.wq = wq * self.h**d
+        self.N = np.ascontiguousarray(N)
+        self.dN = np.ascontiguousarray(dN / self.h)
+
+        # natural -> PETSc numbering: ownership boundaries per direction
+        lxyz = da.getOwnershipRanges()
+        self._bounds = [np.concatenate([[0], np.cumsum(lk)]) for lk in lxyz]
+        self._procs = [len(lk) for lk in lxyz]
+        # number of nodes per rank, rank = px + Px (py + Py pz)
+        counts = np.ones([len(lk) for lk in lxyz][::-1], dtype=np.int64)
+        for k, lk in enumerate(lxyz):
+            shape = [1] * d
+            shape[d - 1 - k] = len(lk)
+            counts = counts * np.asarray(lk, dtype=np.int64).reshape(shape)
+        self._rank_offset = np.concatenate([[0], np.cumsum(counts.ravel())])
+
+        self._mass: Optional[PETSc.Mat] = None
+        self._stiffness: Optional[PETSc.Mat] = None
+
+    # -----------------------------------------------------------------------------------------
+    # numbering
+
+    def petsc_index(self, idx: np.ndarray) -> np.ndarray:
+        """PETSc global index of nodes given by natural indices idx (m, d), x, y, z order."""
+        idx = np.asarray(idx, dtype=np.int64)
+        rank = np.zeros(idx.shape[0], dtype=np.int64)
+        local = np.zeros(idx.shape[0], dtype=np.int64)
+        stride_rank = 1
+        stride_local = np.ones(idx.shape[0], dtype=np.int64)
+        for k in range(self.dim):
+            b = self._bounds[k]
+            p = np.searchsorted(b, idx[:, k], side="right") - 1
+            local += (idx[:, k] - b[p]) * stride_local
+            stride_local = stride_local * (b[p + 1] - b[p])
+            rank += p * stride_rank
+            stride_rank *= self._procs[k]
+        return self._rank_offset[rank] + local
+
+    def box_nodes(self, lo: np.ndarray, shape: np.ndarray) -> np.ndarray:
+        """Natural indices (m, d) of the nodes of the box [lo, lo + shape), x fastest."""
+        axes = [np.arange(lo[k], lo[k] + shape[k]) for k in range(self.dim)]
+        grids = np.meshgrid(*axes[::-1], indexing="ij")[::-1]
+        return np.stack([g.ravel() for g in grids], axis=1)
+
+    def owned_box(self) -> tuple[np.ndarray, np.ndarray]:
+        lo = np.array([s for s, _ in self.ranges])
+        return lo, np.array(self.owned_shape)
+
+    def node_coordinates(self) -> np.ndarray:
+        """Coordinates (m, d) of the owned nodes in the order of the global vector's array."""
+        lo, shape = self.owned_box()
+        return self.box_nodes(lo, shape) * self.h
+
+    # -----------------------------------------------------------------------------------------
+    # assembly of 3^d-stencil contributions
+
+    def add_stencil(self, mat: PETSc.Mat, lo: np.ndarray, shape: np.ndarray,
+                    stencil: np.ndarray, dof: int = 1) -> None:
+        """Add stencil contributions of the box [lo, lo + shape) into ``mat`` (ADD_VALUES).
+
+        stencil[row, o] couples box node ``row`` with its neighbour at offset o.  With dof > 1
+        the same scalar coupling is added to every component (block-diagonal operator).
+        Not collective (assembly is left to the caller).
+        """
+        lo = np.asarray(lo, dtype=np.int64)
+        shape = np.asarray(shape, dtype=np.int64)
+        nodes = self.box_nodes(lo, shape)
+        rows = self.petsc_index(nodes)
+        offs = stencil_offsets(self.dim)
+        nbr = nodes[:, None, :] + offs[None, :, :]  # (m, 3^d, d)
+        valid = np.all((nbr >= 0) & (nbr < self.n), axis=2) & (stencil != 0.0)
+        cols = np.full(nbr.shape[:2], -1, dtype=np.int64)
+        cols[valid] = self.petsc_index(nbr[valid])
+        m, ns = cols.shape
+        indptr = np.arange(0, m * ns + 1, ns, dtype=PETSc.IntType)
+        vals = np.where(valid, stencil, 0.0)
+        for c in range(dof):
+            r = rows * dof + c
+            cc = np.where(cols >= 0, cols * dof + c, -1)
+            mat.setValuesIJV(indptr, cc.ravel().astype(PETSc.IntType), vals.ravel(),
+                             addv=PETSc.InsertMode.ADD_VALUES, rowmap=r.astype(PETSc.IntType))
+
+    def _element_stencil(self, element: np.ndarray) -> tuple:
+        """Stencil of a constant element matrix summed over the owned cells."""
+        d = self.dim
+        lo = np.array([s for s, _ in self.ranges])
+        shape = np.array(self.cell_shape) + 1
+        stencil = np.zeros((int(np.prod(shape)), 3**d))
+        cs = corners(d)
+        rel = self.cell_index - lo
+        stride = np.cumprod([1] + list(shape[:-1]))
+        for a in range(2**d):
+            rows = ((rel + cs[a]) * stride).sum(axis=1)
+            for b in range(2**d):
+                o = int(((cs[b] - cs[a] + 1) * 3 ** np.arange(d)).sum())
+                stencil[rows, o] += element[a, b]
+        return lo, shape, stencil
+
+    def _assemble_constant(self, element: np.ndarray, dof: int = 1) -> PETSc.Mat:
+        dm = self.da if dof == 1 else self.dav
+        mat = dm.createMat()
+        mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+        lo, shape, stencil = self._element_stencil(element)
+        self.add_stencil(mat, lo, shape, stencil, dof=dof)
+        mat.assemble()
+        return mat
+
+    def mass(self) -> PETSc.Mat:
+        """Q1 mass matrix M[1] (scalar).  Collective."""
+        if self._mass is None:
+            m, _ = reference_matrices(self.dim)
+            self._mass = self._assemble_constant(m * self.h**self.dim)
+        return self._mass
+
+    def stiffness(self) -> PETSc.Mat:
+        """Q1 stiffness matrix L[1] (scalar).  Collective."""
+        if self._stiffness is None:
+            _, k = reference_matrices(self.dim)
+            self._stiffness = self._assemble_constant(k * self.h ** (self.dim - 2))
+        return self._stiffness
+
+    def vector_operator(self, mass_coef: float, stiff_coef: float) -> PETSc.Mat:
+        """mass_coef M + stiff_coef K on each displacement component (dof d).  Collective."""
+        m, k = reference_matrices(self.dim)
+        element = mass_coef * m * self.h**self.dim + stiff_coef * k * self.h ** (self.dim - 2)
+        return self._assemble_constant(element, dof=self.dim)
+
+    # -----------------------------------------------------------------------------------------
+    # fields
+
+    def ghosted(self, vec: PETSc.Vec, dof: int = 1) -> np.ndarray:
+        """Ghosted local copy of a global vector: (n_ghost,) or (n_ghost, d).  Collective."""
+        dm = self.da if dof == 1 else self.dav
+        loc = dm.getLocalVec()
+        dm.globalToLocal(vec, loc)
+        arr = loc.getArray(readonly=True).copy()
+        dm.restoreLocalVec(loc)
+        return arr if dof == 1 else arr.reshape(-1, dof)
+
+    def destroy(self) -> None:
+        for obj in (self._mass, self._stiffness, self.dav):
+            if obj is not None:
+                obj.destroy()
+        self._mass = self._stiffness = None
+
+
+def create_hierarchy(comm, dim: int, coarse: int, fine: int) -> list[Level]:
+    """Levels coarse..fine by DMDA refinement (2^l + 1 -> 2^(l+1) + 1 nodes).  Collective."""
+    n = 2**coarse + 1
+    da = PETSc.DMDA().create(dim=dim, sizes=(n,) * dim, dof=1, stencil_width=1,
+                             stencil_type=PETSc.DMDA.StencilType.BOX, comm=comm)
+    da.setUniformCoordinates(0.0, 1.0, 0.0, 1.0, 0.0, 1.0)
+    levels = [Level(da, coarse)]
+    for lev in range(coarse + 1, fine + 1):
+        fda = levels[-1].da.refine()
+        levels.append(Level(fda, lev))
+    return levels

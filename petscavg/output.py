@@ -1,0 +1,201 @@
+"""Output: HDF5 + XDMF 3 that ParaView opens, and summary.json.  The layout is a contract
+(README.md, "Output"):
+
+* datasets in natural C order, (ny, nx) or (nz, ny, nx), vector components last in x, y, z
+  order (in 2D vectors have 3 components with z = 0, so that ParaView shows them as vectors);
+* node data: ``V``, and per shape i: ``input_i`` (v_i), ``mask_i`` (chi_i), ``displacement_i``
+  (Phi_i - x in units of Omega);
+* cell data (one value per grid cell, at the cell centre), per shape: ``det_i``, ``length_i``
+  (|D Phi_i|_2), ``area_i`` (|cof D Phi_i|_2, 3D only), ``energy_density_i`` (the weighted W);
+* root attributes: dimension, level, nodes, origin, spacing (x, y, z order), the parameters.
+
+Written in parallel with h5py's MPI driver: each rank writes its own block, so the files do not
+depend on the number of ranks.  Files are written under a temporary name and renamed when
+complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+os.environ.setdefault("H5PY_ALWAYS_USE_MPI", "1")  # Debian's h5py: load the MPI build
+
+import h5py  # noqa: E402
+import numpy as np  # noqa: E402
+from mpi4py import MPI  # noqa: E402
+from petsc4py import PETSc  # noqa: E402
+
+from .grid import Level  # noqa: E402
+from .kernels import elasticity  # noqa: E402
+from .kernels.quadrature import q1_basis  # noqa: E402
+
+
+def cell_diagnostics(level: Level, u: PETSc.Vec, omega_nodes: PETSc.Vec | None,
+                     material) -> dict:
+    """det, |D Phi|, |cof D Phi| (3D) and weighted W at the centre of each owned cell."""
+    d = level.dim
+    ug = level.ghosted(u, dof=d)
+    _, dn = q1_basis(np.full((1, d), 0.5))
+    dn = dn[0] / level.h  # (nc, d)
+    F = np.einsum("eci,cj->eij", ug[level.corner], dn) + np.eye(d)
+    det = np.linalg.det(F)
+    out = {"det": det, "length": np.linalg.norm(F, axis=(1, 2))}
+    if d == 3:
+        safe = np.where(np.abs(det) > 1e-300, det, 1e-300)
+        cof = safe[:, None, None] * np.linalg.inv(np.where(np.abs(det[:, None, None]) > 1e-300,
+                                                           F, np.eye(d))).swapaxes(1, 2)
+        out["area"] = np.linalg.norm(cof, axis=(1, 2))
+    W = elasticity.density(F, material)
+    if omega_nodes is not None:
+        og = level.ghosted(omega_nodes)
+        W = W * og[level.corner].mean(axis=1)
+    out["energy_density"] = np.where(np.isfinite(W), W, np.nan)
+    return out
+
+
+class LevelWriter:
+    """Writes one level's fields to ``<stem>.h5`` and ``<stem>.xdmf``.  Collective."""
+
+    def __init__(self, level: Level, path_stem: str, attributes: dict):
+        self.level = level
+        self.stem = path_stem
+        self.h5_path = path_stem + ".h5"
+        self.tmp_path = self.h5_path + ".partial"
+        comm = level.comm.tompi4py()
+        self.comm = comm
+        self.file = h5py.File(self.tmp_path, "w", driver="mpio", comm=comm)
+        for key, value in attributes.items():
+            self.file.attrs[key] = value
+        self.node_fields: list[tuple[str, int]] = []
+        self.cell_fields: list[str] = []
+
+    def _node_slab(self):
+        lev = self.level
+        return tuple(slice(s, e) for s, e in reversed(lev.ranges))
+
+    def node_field(self, name: str, vec: PETSc.Vec, dof: int = 1) -> None:
+        lev = self.level
+        n = lev.n
+        arr = vec.getArray(readonly=True).reshape(tuple(reversed(lev.owned_shape)) + (dof,))
+        comps = 3 if (dof > 1 and lev.dim == 2) else dof
+        shape = (n,) * lev.dim + ((comps,) if dof > 1 else ())
+        dset = self.file.create_dataset(name, shape=shape, dtype="f8")
+        if dof > 1 and comps != dof:
+            arr = np.concatenate([arr, np.zeros(arr.shape[:-1] + (comps - dof,))], axis=-1)
+        data = arr if dof > 1 else arr[..., 0]
+        with dset.collective:
+            dset[self._node_slab()] = data
+        self.node_fields.append((name, comps if dof > 1 else 1))
+
+    def cell_field(self, name: str, values: np.ndarray) -> None:
+        lev = self.level
+        shape = (lev.n - 1,) * lev.dim
+        dset = self.file.create_dataset(name, shape=shape, dtype="f8")
+        lo = [s for s, _ in lev.ranges]
+        slab = tuple(slice(lo[k], lo[k] + lev.cell_shape[k]) for k in reversed(range(lev.dim)))
+        with dset.collective:
+            dset[slab] = values.reshape(tuple(reversed(lev.cell_shape)))
+        self.cell_fields.append(name)
+
+    def close(self) -> None:
+        """Close, rename to the final name and write the XDMF (rank 0)."""
+        self.file.close()
+        self.comm.Barrier()
+        if self.comm.rank == 0:
+            os.replace(self.tmp_path, self.h5_path)
+            with open(self.stem + ".xdmf.partial", "w") as f:
+                f.write(self.xdmf())
+            os.replace(self.stem + ".xdmf.partial", self.stem + ".xdmf")
+        self.comm.Barrier()
+
+    def xdmf(self) -> str:
+        """XDMF 3 text: a 3DCoRectMesh (2D grids as 1 x ny x nx), z, y, x order throughout."""
+        lev = self.level
+        n, h = lev.n, lev.h
+        nodes = [n] * lev.dim + [1] * (3 - lev.dim)  # x, y, z
+        cells = [n - 1] * lev.dim + [1] * (3 - lev.dim)
+        ndims = " ".join(map(str, reversed(nodes)))
+        cdims = " ".join(map(str, reversed(cells)))
+        h5 = os.path.basename(self.h5_path)
+        out = [
+            '<?xml version="1.0" ?>',
+            '<Xdmf Version="3.0" xmlns:xi="http://www.w3.org/2001/XInclude">',
+            "  <Domain>",
+            f'    <Grid Name="level{lev.level}" GridType="Uniform">',
+            f'      <Topology TopologyType="3DCoRectMesh" Dimensions="{ndims}"/>',
+            '      <Geometry GeometryType="ORIGIN_DXDYDZ">',
+            '        <DataItem Dimensions="3" NumberType="Float" Precision="8" '
+            'Format="XML">0 0 0</DataItem>',
+            '        <DataItem Dimensions="3" NumberType="Float" Precision="8" '
+            f'Format="XML">{h!r} {h!r} {h!r}</DataItem>',
+            "      </Geometry>",
+        ]
+        for name, comps in self.node_fields:
+            kind = "Vector" if comps > 1 else "Scalar"
+            dims = ndims + (f" {comps}" if comps > 1 else "")
+            out += [
+                f'      <Attribute Name="{name}" AttributeType="{kind}" Center="Node">',
+                f'        <DataItem Dimensions="{dims}" NumberType="Float" Precision="8" '
+                f'Format="HDF">{h5}:/{name}</DataItem>',
+                "      </Attribute>",
+            ]
+        for name in self.cell_fields:
+            out += [
+                f'      <Attribute Name="{name}" AttributeType="Scalar" Center="Cell">',
+                f'        <DataItem Dimensions="{cdims}" NumberType="Float" Precision="8" '
+                f'Format="HDF">{h5}:/{name}</DataItem>',
+                "      </Attribute>",
+            ]
+        out += ["    </Grid>", "  </Domain>", "</Xdmf>", ""]
+        return "\n".join(out)
+
+
+def write_level(path_stem: str, level: Level, V: PETSc.Vec, inputs: list, masks: list,
+                displacements: list, params, extra_attrs: dict | None = None) -> None:
+    """All fields of one level.  Collective."""
+    material = (params.a1, params.a2, params.a3, params.p, params.q, params.r, params.s)
+    attrs = {
+        "dimension": level.dim,
+        "level": level.level,
+        "nodes": level.n,
+        "origin": np.zeros(level.dim),
+        "spacing": np.full(level.dim, level.h),
+        "eps": params.eps_factor * level.h,
+        "n_shapes": len(inputs),
+        "parameters": json.dumps({k: v for k, v in params.as_dict().items()}, default=str),
+    }
+    for key, value in params.as_dict().items():
+        if isinstance(value, (int, float, str, bool)):
+            attrs["param_" + key] = value
+    attrs.update(extra_attrs or {})
+    writer = LevelWriter(level, path_stem, attrs)
+    writer.node_field("V", V)
+    for i, (v, chi, u) in enumerate(zip(inputs, masks, displacements)):
+        writer.node_field(f"input_{i}", v)
+        writer.node_field(f"mask_{i}", chi)
+        writer.node_field(f"displacement_{i}", u, dof=level.dim)
+    for i, (chi, u) in enumerate(zip(masks, displacements)):
+        omega = None
+        if not params.homogeneous:
+            omega = chi.copy()
+            omega.scale(1.0 - params.delta)
+            omega.shift(params.delta)
+        diag = cell_diagnostics(level, u, omega, material)
+        if omega is not None:
+            omega.destroy()
+        writer.cell_field(f"det_{i}", diag["det"])
+        writer.cell_field(f"length_{i}", diag["length"])
+        if "area" in diag:
+            writer.cell_field(f"area_{i}", diag["area"])
+        writer.cell_field(f"energy_density_{i}", diag["energy_density"])
+    writer.close()
+
+
+def write_summary(path: str, summary: dict, comm) -> None:
+    """summary.json on rank 0 (written under a temporary name, then renamed)."""
+    if comm.rank == 0:
+        with open(path + ".partial", "w") as f:
+            json.dump(summary, f, indent=1, default=float)
+        os.replace(path + ".partial", path)
+    comm.Barrier()

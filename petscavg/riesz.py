@@ -1,0 +1,72 @@
+"""The H1 Riesz map of the deformation descent (7.4).
+
+The metric (Psi1, Psi2)_sigma = (Psi1, Psi2)_L2 + sigma^2/2 (D Psi1, D Psi2)_L2 has the matrix
+R = M + sigma^2/2 K on each displacement component.  The Riesz map turns the derivative (a dual
+vector) into the gradient (a displacement): solve R g = dE.  KSP prefix ``riesz_``; by default a
+single multigrid V-cycle (the paper: enough) with PCMG on the DMDA hierarchy and Galerkin coarse
+operators (the DM is used for the hierarchy only).
+"""
+
+from __future__ import annotations
+
+from petsc4py import PETSc
+
+from . import compat
+from .grid import Level
+from .vstep import check_ksp
+
+
+def _default_option(name: str, value: str) -> None:
+    opts = PETSc.Options()
+    if not opts.hasName(name):
+        opts.setValue(name, value)
+
+
+class RieszMap:
+    """R = M + sigma^2/2 K per component and its inverse by KSP + PCMG.  Collective."""
+
+    prefix = "riesz_"
+
+    def __init__(self, level: Level, sigma: float, coarsest: int = 2):
+        self.level = level
+        self.matrix = level.vector_operator(1.0, 0.5 * sigma**2)
+        ksp = PETSc.KSP().create(comm=level.comm)
+        ksp.setOptionsPrefix(self.prefix)
+        ksp.setOperators(self.matrix)
+        ksp.setDM(level.dav)
+        compat.set_dm_inactive(ksp)
+        ksp.setType("preonly")
+        pc = ksp.getPC()
+        pc.setType("mg")
+        pc.setMGLevels(max(1, level.level - coarsest + 1))
+        # Galerkin coarse operators have no petsc4py setter: give them as a default option
+        _default_option(self.prefix + "pc_mg_galerkin", "both")
+        ksp.setFromOptions()
+        self.ksp = ksp
+
+    def apply(self, dual: PETSc.Vec, primal: PETSc.Vec) -> None:
+        """primal = R^-1 dual."""
+        self.ksp.solve(dual, primal)
+        check_ksp(self.ksp, "H1 Riesz map (-riesz_)")
+
+    def inner(self, a: PETSc.Vec, b: PETSc.Vec) -> float:
+        """(a, b)_sigma for displacements a, b."""
+        rb = b.duplicate()
+        self.matrix.mult(b, rb)
+        value = a.dot(rb)
+        rb.destroy()
+        return float(value)
+
+    def destroy(self) -> None:
+        self.ksp.destroy()
+        self.matrix.destroy()
+
+
+class RieszPC:
+    """A PCPYTHON context that applies R^-1 (TAO LMVM's initial Hessian inverse)."""
+
+    def __init__(self, riesz: RieszMap):
+        self.riesz = riesz
+
+    def apply(self, pc: PETSc.PC, x: PETSc.Vec, y: PETSc.Vec) -> None:
+        self.riesz.apply(x, y)
