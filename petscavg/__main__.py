@@ -11,12 +11,17 @@ import sys
 
 
 def _find_petsc_dir() -> None:
-    """Debian's petsc4py needs PETSC_DIR: use the installed PETSc when it is not set."""
-    if os.environ.get("PETSC_DIR"):
-        return
-    found = sorted(glob.glob("/usr/lib/petscdir/petsc*/*-real"))
-    if found:
+    """Debian's petsc4py is found through PETSC_DIR, read when Python starts (a .pth file):
+    when it was not set, use the newest installed real-scalar PETSc and put its petsc4py on
+    the path."""
+    if not os.environ.get("PETSC_DIR"):
+        found = sorted(glob.glob("/usr/lib/petscdir/petsc*/*-real"))
+        if not found:
+            return
         os.environ["PETSC_DIR"] = found[-1]
+    path = os.path.join(os.environ["PETSC_DIR"], "lib", "python3", "dist-packages")
+    if os.path.isdir(path) and path not in sys.path:
+        sys.path.append(path)
 
 
 def split_argv(argv: list[str]) -> tuple[list[str], list[str]]:

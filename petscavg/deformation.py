@@ -93,8 +93,7 @@ class DeformationSolver:
         i = self.current
         self.evaluations += 1
         terms = self.problem.shape_energy(i, x, self.V, grad=g)
-        value = (self.problem.weights[i] * terms.elastic
-                 + self.problem.mismatch_factor * terms.mismatch)
+        value = self.problem.objective(i, terms)
         if self.first_value is None:
             self.first_value = value
         if not math.isfinite(value):

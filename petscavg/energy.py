@@ -123,11 +123,16 @@ class LevelProblem:
             vec.destroy()
         return float(value)
 
+    def objective(self, i: int, terms: ShapeEnergy) -> float:
+        """lambda_i W_i + gamma/n F_i; infinite for a fold even when lambda_i = 0."""
+        if not np.isfinite(terms.elastic):
+            return float(np.inf)
+        return float(self.weights[i] * terms.elastic + self.mismatch_factor * terms.mismatch)
+
     def total(self, terms: list[ShapeEnergy], length: float) -> float:
         """The total energy (4.2) from its terms."""
-        elastic = sum(w * t.elastic for w, t in zip(self.weights, terms))
-        mismatch = self.mismatch_factor * sum(t.mismatch for t in terms)
-        return float(elastic + mismatch + self.params.mu * length)
+        return float(sum(self.objective(i, t) for i, t in enumerate(terms))
+                     + self.params.mu * length)
 
     # -----------------------------------------------------------------------------------------
 

@@ -47,7 +47,9 @@ Not collective: pure numpy, deterministic, the same result on every rank.
 
 from __future__ import annotations
 
+import contextlib
 import glob
+import io
 import logging
 import os
 import re
@@ -213,7 +215,9 @@ def _select_labels(path: str, values: np.ndarray, labels: Optional[np.ndarray]) 
     missing = [v for v in labels if not np.any(values == v)]
     if missing:
         present = np.unique(values)
-        raise UserError(f"{path}: label {_format_values(np.array(missing))} does not occur "
+        which = "label" if len(missing) == 1 else "labels"
+        verb = "does" if len(missing) == 1 else "do"
+        raise UserError(f"{path}: {which} {_format_values(np.array(missing))} {verb} not occur "
                         f"(labels present: {_format_values(present)})")
     return np.isin(values, labels)
 
@@ -434,8 +438,7 @@ def _read_mesh(path: str) -> _Source:
             units = "mm"
             cell_types = ["triangle"]
         else:
-            import meshio
-            mesh = meshio.read(path)
+            mesh = _meshio_read(path)
             points = mesh.points
             triangles, cell_types = _triangles_of(mesh.cells)
     except UserError:
@@ -462,6 +465,19 @@ def _read_mesh(path: str) -> _Source:
                        "vote of ray parities along x, y and z", path, open_edges, boundary,
                        nonmanifold)
     return _Source(path=path, dim=3, units=units, points=points, triangles=triangles)
+
+
+def _meshio_read(path: str):
+    """meshio.read, with its messages captured: on a bad file it prints and calls sys.exit."""
+    import meshio
+
+    said = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):
+            return meshio.read(path)
+    except SystemExit:
+        raise UserError(f"{path}: cannot read the mesh ({' '.join(said.getvalue().split())})") \
+            from None
 
 
 def _triangles_of(cells) -> tuple[np.ndarray, list[str]]:

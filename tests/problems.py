@@ -1,0 +1,104 @@
+"""Small problems shared by the tests (generated shapes; no data files)."""
+
+from __future__ import annotations
+
+import numpy as np
+from petsc4py import PETSc
+
+from petscavg.energy import LevelProblem
+from petscavg.grid import create_hierarchy
+from petscavg.options import Parameters
+from petscavg.phasefield import input_fields
+from petscavg.shapes import generated_shape
+
+
+def small_problem(dim: int = 2, level: int = 4, specs=None, **overrides):
+    """A LevelProblem on one level with generated shapes; returns (problem, level, params)."""
+    if specs is None:
+        specs = ["bar:180", "bar:118"] if dim == 2 else ["cylinder:180", "cylinder:120"]
+    params = Parameters(level=level, coarse_level=level, **overrides)
+    lev = create_hierarchy(PETSc.COMM_WORLD, dim, level, level)[0]
+    shapes = [generated_shape(s, 2**level + 1) for s in specs]
+    v, chi = input_fields(lev, shapes, params.eps_factor * lev.h)
+    return LevelProblem(lev, params, v, chi), lev, params
+
+
+def smooth_displacement(lev, amplitude: float, seed: int = 0) -> PETSc.Vec:
+    """A smooth displacement field (a few sines), the same on any number of ranks."""
+    rng = np.random.default_rng(seed)
+    x = lev.node_coordinates()
+    d = lev.dim
+    out = np.zeros((x.shape[0], d))
+    for comp in range(d):
+        for _ in range(3):
+            k = rng.integers(1, 4, size=d)
+            phase = rng.uniform(0, 2 * np.pi)
+            out[:, comp] += np.sin(np.pi * (x @ k) + phase)
+    u = lev.dav.createGlobalVec()
+    u.setArray((amplitude / 3.0 * out).ravel())
+    return u
+
+
+def smooth_scalar(lev, seed: int = 1) -> PETSc.Vec:
+    rng = np.random.default_rng(seed)
+    x = lev.node_coordinates()
+    k = rng.integers(1, 4, size=lev.dim)
+    v = lev.da.createGlobalVec()
+    v.setArray(0.5 + 0.4 * np.cos(np.pi * (x @ k)))
+    return v
+
+
+def bend_angle(h5_path: str, spec: str = "bar:180", shape: int = 0) -> float:
+    """Bend angle (degrees) of the image of a generated bar's arms under its deformation.
+
+    Points on each arm's centre line (away from the fold and the ends) are mapped by
+    Phi = x + u(x), a line is fitted to each arm, and the angle between the two arms,
+    pointing away from the fold, is returned (180 = straight).
+    """
+    import h5py
+    from scipy.interpolate import RegularGridInterpolator
+
+    from petscavg.shapes import GENERATORS
+
+    kind, _, arg = spec.partition(":")
+    inside = GENERATORS[kind](arg, 2)
+    fold = inside.fold
+    with h5py.File(h5_path, "r", driver=None) as f:
+        u = f[f"displacement_{shape}"][...]
+    n = u.shape[0]
+    x = np.linspace(0.0, 1.0, n)
+    interp = [RegularGridInterpolator((x, x), u[..., k]) for k in range(2)]  # (y, x) order
+    directions = []
+    for end in inside.ends:
+        t = np.linspace(0.3, 0.9, 25)[:, None]
+        pts = fold + t * (end - fold)
+        yx = pts[:, ::-1]
+        mapped = pts + np.stack([interp[k](yx) for k in range(2)], axis=1)
+        centred = mapped - mapped.mean(axis=0)
+        direction = np.linalg.svd(centred)[2][0]
+        if direction @ (mapped[-1] - mapped[0]) < 0:
+            direction = -direction
+        directions.append(direction)
+    cosine = np.clip(directions[0] @ directions[1], -1.0, 1.0)
+    return float(np.degrees(np.arccos(cosine)))
+
+
+def run_cli(args, ranks: int = 1, timeout: float = 600, cwd=None):
+    """Run ``python -m petscavg`` as a user does (under mpirun for ranks > 1)."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ)
+    env.update(OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
+               OMPI_MCA_rmaps_base_oversubscribe="1", H5PY_ALWAYS_USE_MPI="1")
+    # a test already running under mpirun must not hand its MPI environment to the child
+    for key in list(env):
+        if key.startswith(("OMPI_COMM_WORLD", "PMIX_", "OMPI_MCA_ess", "OMPI_MCA_orte",
+                           "OMPI_MCA_pmix")):
+            del env[key]
+    cmd = [sys.executable, "-m", "petscavg", *args]
+    if ranks > 1:
+        cmd = ["mpirun", "-n", str(ranks), *cmd]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env,
+                          cwd=cwd)

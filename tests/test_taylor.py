@@ -1,0 +1,86 @@
+"""Taylor tests: the remainder E(x + t dx) - E(x) - t <dE, dx> must decay like t^2."""
+
+import numpy as np
+import pytest
+
+from petscavg.kernels import elasticity
+from problems import small_problem, smooth_displacement, smooth_scalar
+
+MATERIALS = [(1.0, 0.0, 1.0, 4.0, 4.0, 2.0, 2.0), (1.0, 0.7, 0.5, 4.0, 4.0, 2.0, 2.0),
+             (1.0, 1.0, 1.0, 2.0, 2.0, 1.0, 1.0), (2.0, 1.0, 1.0, 3.0, 5.0, 1.5, 2.5)]
+
+
+def convergence_order(f, df_dx, ts):
+    """Observed orders of the Taylor remainders |f(t) - f(0) - t df| at the ts."""
+    f0 = f(0.0)
+    rem = np.array([abs(f(t) - f0 - t * df_dx) for t in ts])
+    return np.log(rem[:-1] / rem[1:]) / np.log(ts[:-1] / ts[1:]), rem
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("material", MATERIALS)
+def test_density_derivative(dim, material):
+    rng = np.random.default_rng(dim)
+    A = np.eye(dim) + 0.3 * rng.standard_normal((dim, dim))
+    if np.linalg.det(A) < 0:
+        A[0] *= -1
+    B = rng.standard_normal((dim, dim))
+    P = elasticity.stress(A, material)
+    orders, _ = convergence_order(lambda t: float(elasticity.density(A + t * B, material)),
+                                  float(np.sum(P * B)), np.array([1e-2, 5e-3, 2.5e-3, 1.25e-3]))
+    assert np.all(orders > 1.9), orders
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("homogeneous", [False, True])
+def test_shape_energy_gradient(dim, homogeneous):
+    """d/du (lambda W + gamma/n F) at a deformation away from the identity, both terms."""
+    level = 4 if dim == 2 else 3
+    problem, lev, params = small_problem(
+        dim, level, elastic_domain="homogeneous" if homogeneous else "object",
+        gamma=1.0, a1=1.0, a2=0.5 if dim == 3 else 0.0, a3=1.0, mu=1.0)
+    u = smooth_displacement(lev, 0.03, seed=2)  # |D u| about 0.2: far from id, no fold
+    du = smooth_displacement(lev, 1.0, seed=3)
+    V = smooth_scalar(lev)
+    g = u.duplicate()
+    problem.shape_energy(1, u, V, grad=g)
+    lam, fac = problem.weights[1], problem.mismatch_factor
+
+    def energy(t):
+        x = u.copy()
+        x.axpy(t, du)
+        e = problem.shape_energy(1, x, V)
+        x.destroy()
+        return lam * e.elastic + fac * e.mismatch
+
+    ts = np.array([1e-3, 5e-4, 2.5e-4, 1.25e-4]) * lev.h
+    orders, rem = convergence_order(energy, g.dot(du), ts)
+    assert np.all(orders > 1.8), (orders, rem)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim", [2, 3])
+def test_phase_field_gradient(dim):
+    """The v-system is the Hessian of E in V: E(V + t dV) - E(V) - t (2 (A V - b), dV) = O(t^2)."""
+    level = 4 if dim == 2 else 3
+    problem, lev, params = small_problem(dim, level, gamma=10.0, mu=0.5)
+    us = [smooth_displacement(lev, 0.03, seed=s) for s in (5, 6)]
+    V, dV = smooth_scalar(lev, 7), smooth_scalar(lev, 8)
+    A, b = problem.create_vsystem()
+    problem.vsystem(us, A, b)
+    r = V.duplicate()
+    A.mult(V, r)
+    r.axpy(-1.0, b)
+
+    def energy(t):
+        x = V.copy()
+        x.axpy(t, dV)
+        terms = [problem.shape_energy(i, u, x) for i, u in enumerate(us)]
+        value = problem.total(terms, problem.length(x))
+        x.destroy()
+        return value
+
+    ts = np.array([1e-1, 5e-2, 2.5e-2, 1.25e-2])
+    orders, rem = convergence_order(energy, 2.0 * r.dot(dV), ts)
+    assert np.all(np.abs(orders - 2.0) < 0.05), (orders, rem)
