@@ -56,7 +56,8 @@ def raster_moments(mask: np.ndarray, matrix: np.ndarray, offset: np.ndarray) -> 
     slabs of the first axis so that huge masks do not need all their coordinates at once.
     """
     d = mask.ndim
-    centre = (np.array(mask.shape, dtype=float) - 1.0) / 2.0  # sums about the middle: no cancellation
+    # sums about the middle of the array, to avoid cancellation
+    centre = (np.array(mask.shape, dtype=float) - 1.0) / 2.0
     per_slice = max(1, int(np.prod(mask.shape[1:])))
     step = max(1, _MOMENT_CHUNK // per_slice)
     count = 0
@@ -183,7 +184,7 @@ def unit_box(boxes: Sequence[tuple[np.ndarray, np.ndarray]], margin: float) -> U
 
 
 def omega_frame(placement: Placement, box: UnitBox, units: str) -> Frame:
-    """Frame mapping Omega to the input's original coordinates: x = c + R^T (m + s (w - 1/2) - t)."""
+    """Frame from Omega to the input's original coordinates: x = c + R^T (m + s (w - 1/2) - t)."""
     rt = placement.rotation.T
     matrix = box.side * rt
     offset = placement.centroid + rt @ (box.middle - 0.5 * box.side - placement.target)

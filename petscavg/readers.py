@@ -72,7 +72,7 @@ ARRAY_SUFFIXES = (".npy", ".npz", ".h5", ".hdf5")
 GIFTI_SUFFIXES = (".gii", ".gii.gz")
 
 # candidate (triangle, column) pairs tested at a time by the voxeliser
-_PAIR_CHUNK = 4_000_000
+_PAIR_CHUNK = 1_000_000
 # nodes along the longest side of the raster on which a mesh's moments are measured: the
 # working resolution, within these bounds
 _MESH_MOMENT_NODES = (65, 129)
@@ -602,7 +602,8 @@ def _ray_parity(points: np.ndarray, triangles: np.ndarray, shape: tuple[int, ...
     ids = triangles.copy()
     pu = points[ids, u_axis]
     pv = points[ids, v_axis]
-    area = (pu[:, 1] - pu[:, 0]) * (pv[:, 2] - pv[:, 0]) - (pv[:, 1] - pv[:, 0]) * (pu[:, 2] - pu[:, 0])
+    area = ((pu[:, 1] - pu[:, 0]) * (pv[:, 2] - pv[:, 0])
+            - (pv[:, 1] - pv[:, 0]) * (pu[:, 2] - pu[:, 0]))
     ids = ids[area != 0]  # triangles parallel to the ray are never crossed
     flip = area[area != 0] < 0  # make every projected triangle counter-clockwise
     ids[flip] = ids[flip][:, [0, 2, 1]]
@@ -714,7 +715,7 @@ def _voxelize_mesh(source: _Source, frame_matrix: np.ndarray, frame_offset: np.n
 
 def _mesh_moment_raster(source: _Source, resolution: int,
                         components: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The mesh voxelised on a raster of its own bounding box, for moments: (mask, matrix, offset)."""
+    """The mesh voxelised on a raster of its bounding box, for moments: (mask, matrix, offset)."""
     lo, hi = source.points.min(axis=0), source.points.max(axis=0)
     nodes = min(max(resolution, _MESH_MOMENT_NODES[0]), _MESH_MOMENT_NODES[1])
     step = float(np.max(hi - lo)) / (nodes - 1)
@@ -781,7 +782,9 @@ def read_shapes(paths: list[str], *, resolution: int, margin: float = 0.1,
     rasters = []  # (mask, matrix, offset) for moments and boxes
     for source in sources:
         if source.is_mesh:
-            rasters.append(_mesh_moment_raster(source, resolution, int(components)) if align != "none" else None)
+            needed = align != "none"
+            rasters.append(_mesh_moment_raster(source, resolution, int(components))
+                           if needed else None)
         else:
             rasters.append((source.mask, source.matrix, source.offset))
     moments = [frames.raster_moments(*r) if r is not None else None for r in rasters]

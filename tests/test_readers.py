@@ -49,7 +49,7 @@ def egg_mask(shape, centre, angle_deg, a=40.0, b=20.0):
 
 
 def sphere_mesh(radius=10.0, centre=(3.0, 4.0, 5.0), n=1500):
-    """Convex hull of a Fibonacci point set on a sphere, outward oriented; returns (P, T, volume)."""
+    """Convex hull of Fibonacci points on a sphere, outward: (points, triangles, volume)."""
     i = np.arange(n) + 0.5
     phi = np.arccos(1.0 - 2.0 * i / n)
     theta = np.pi * (1.0 + 5.0**0.5) * i
@@ -76,7 +76,7 @@ def box_mesh(lo, hi, quads=False):
 
 
 def write_nifti(path, data, zooms, flip_x=True, origin=(-40.0, 10.0, 25.0)):
-    """NIfTI with voxel sizes ``zooms`` (mm), optionally a flipped first axis; returns the affine."""
+    """NIfTI with voxel sizes ``zooms`` (mm), optionally a flipped first axis."""
     affine = np.diag([*zooms, 1.0])
     affine[:3, 3] = origin
     if flip_x:
@@ -121,9 +121,10 @@ def test_image_formats_disc_area(tmp_path, suffix):
     assert shape.dim == 2 and shape.mask.shape == (65, 65)
     assert np.allclose(shape.origin, 0) and shape.spacing == pytest.approx(1 / 64)
     assert shape.frame.units == "pixel"
-    h = node_length(shape)  # about 1 pixel
-    # the digitised disc itself is within about a pixel layer; the resampling adds a fraction of h
-    assert abs(physical_measure(shape) - np.pi * radius**2) < 0.25 * 2 * np.pi * radius * h
+    h = node_length(shape)  # about 1.1 pixel
+    # a digitised disc's area is within O(R^(2/3)) pixels of pi R^2; blurring and thresholding
+    # moves the boundary by a small fraction of a node: allow 0.1 h along the perimeter
+    assert abs(physical_measure(shape) - np.pi * radius**2) < 0.1 * 2 * np.pi * radius * h
     assert np.allclose(mask_centroid_physical(shape), (60.0, 70.0), atol=0.25 * h)
 
 
@@ -145,7 +146,8 @@ def test_polarity_colour_and_alpha(tmp_path):
     shapes = read_shapes(names, resolution=65, align="none")
     for s in shapes:
         assert iou(s.mask, shapes[0].mask) > 0.99
-        assert abs(physical_measure(s) - np.pi * radius**2) < 0.25 * 2 * np.pi * radius * node_length(s)
+        tolerance = 0.1 * 2 * np.pi * radius * node_length(s)
+        assert abs(physical_measure(s) - np.pi * radius**2) < tolerance
 
 
 def test_grey_threshold_and_otsu(tmp_path):
@@ -242,9 +244,10 @@ def test_nifti_anisotropic_sphere_is_round(tmp_path):
     (shape,) = read_shapes([str(path)], resolution=49)
     assert shape.frame.units == "mm" and shape.mask.shape == (49, 49, 49)
     h = node_length(shape)
-    # digitised at 2 mm, the sphere's radius is known to about a voxel half-width
+    # the anti-aliasing blur (sigma up to 1 mm here) moves a convex boundary inwards by about
+    # sigma^2 / R = 0.08 mm: allow 0.1 mm over the surface
     volume = physical_measure(shape)
-    assert abs(volume - 4 / 3 * np.pi * radius**3) < 0.5 * 4 * np.pi * radius**2 * 1.0
+    assert abs(volume - 4 / 3 * np.pi * radius**3) < 0.1 * 4 * np.pi * radius**2
     assert np.allclose(mask_centroid_physical(shape), centre_mm, atol=0.5)
     # round: equal extents (in nodes) along x, y and z, and nearly equal second moments
     idx = np.argwhere(shape.mask).astype(float)
@@ -423,8 +426,10 @@ def test_errors_name_the_file(tmp_path):
     _expect_error([tmp_path / "garbage.stl"], r"garbage\.stl: ")
     (tmp_path / "shape.xyz").write_text("1 2 3\n")
     _expect_error([tmp_path / "shape.xyz"], r"shape\.xyz: unsupported file type '\.xyz'")
-    _expect_error([tmp_path / "vol.npy", tmp_path / "ok.png"], r"ok\.png: the input is 2D but .*vol\.npy is 3D")
-    _expect_error([tmp_path / "ok.png", tmp_path / "vol.npy"], r"vol\.npy: the input is 3D but .*ok\.png is 2D")
+    _expect_error([tmp_path / "vol.npy", tmp_path / "ok.png"],
+                  r"ok\.png: the input is 2D but .*vol\.npy is 3D")
+    _expect_error([tmp_path / "ok.png", tmp_path / "vol.npy"],
+                  r"vol\.npy: the input is 3D but .*ok\.png is 2D")
     _expect_error([tmp_path / "ok.png"], r"ok\.png: the input is 2D but 3D", dim=3)
     Image.fromarray(np.full((20, 20), 77, np.uint8)).save(tmp_path / "uniform.png")
     _expect_error([tmp_path / "uniform.png"], r"uniform\.png: the image is uniform")
@@ -434,9 +439,10 @@ def test_errors_name_the_file(tmp_path):
     _expect_error([tmp_path / "zeros.npy"], r"zeros\.npy: the object mask is empty after label")
     np.save(tmp_path / "ones.npy", np.ones((5, 5, 5)))
     _expect_error([tmp_path / "ones.npy"], r"ones\.npy: the object fills the whole image")
-    _expect_error([tmp_path / "vol.npy"], r"vol\.npy: label 2 does not occur \(labels present: 0, 1\)",
-                  label="2")
-    meshio.write_points_cells(str(tmp_path / "lines.vtu"), np.eye(3), [("line", np.array([[0, 1], [1, 2]]))])
+    _expect_error([tmp_path / "vol.npy"],
+                  r"vol\.npy: label 2 does not occur \(labels present: 0, 1\)", label="2")
+    lines = [("line", np.array([[0, 1], [1, 2]]))]
+    meshio.write_points_cells(str(tmp_path / "lines.vtu"), np.eye(3), lines)
     _expect_error([tmp_path / "lines.vtu"], r"lines\.vtu: the mesh has no triangles")
     tiny = np.zeros((64, 64, 64), bool)
     tiny[0, 0, 0] = tiny[63, 63, 63] = True
@@ -467,7 +473,8 @@ def test_expand_inputs(tmp_path):
         (tmp_path / name).write_bytes(b"")
     sub = tmp_path / "lists"
     sub.mkdir()
-    (sub / "inputs.txt").write_text("# shapes\n../c.gif\n\n../*.png\n" + str(tmp_path / "a.png") + "\n")
+    listing = "# shapes\n../c.gif\n\n../*.png\n" + str(tmp_path / "a.png") + "\n"
+    (sub / "inputs.txt").write_text(listing)
     out = expand_inputs([str(tmp_path / "*.png"), str(sub / "inputs.txt"), "x.h5:/seg"])
     a, b, c = (str(tmp_path / n) for n in ("a.png", "b.png", "c.gif"))
     assert [os.path.normpath(p) for p in out] == [a, b, c, a, b, a, "x.h5:/seg"]
@@ -524,7 +531,8 @@ def test_data_kits19_kidney():
 @pytest.mark.data
 def test_data_visible_human_patellae(caplog):
     folder = _data("3d_meshes", "visible_human_bones")
-    names = [os.path.join(folder, f"VHF_{side}_Bone_Patella_smooth.stl") for side in ("Left", "Right")]
+    names = [os.path.join(folder, f"VHF_{side}_Bone_Patella_smooth.stl")
+             for side in ("Left", "Right")]
     with caplog.at_level(logging.WARNING, logger="petscavg.readers"):
         left, right = read_shapes(names, resolution=65, align="principal")
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING]  # closed meshes
