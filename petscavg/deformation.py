@@ -6,8 +6,8 @@ a line search; the objective returns the derivative (a dual vector) and the H1 R
 
 * ``-descent lmvm`` (default): TAO LMVM with the Riesz map as initial Hessian (its inverse is
   applied by the ``riesz_`` KSP through a PCPYTHON);
-* ``-descent sd``: the same with an empty quasi-Newton history, i.e. the paper's preconditioned
-  steepest descent (7.3) with TAO's line search.
+* ``-descent sd``: the paper's preconditioned steepest descent (7.3) with its Armijo step
+  control (halve tau on failure, double it while the condition holds), for comparison.
 
 det D Phi <= 0 is infinite energy: the Armijo line search (default ``-phi_tao_ls_type armijo``)
 backs off from it and never accepts a fold.  Each shape keeps a step scale tau_i, the paper's
@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from petsc4py import PETSc
 
+from . import compat
 from .energy import LevelProblem
 from .errors import ConvergenceError
 from .riesz import RieszMap, RieszPC
@@ -65,11 +66,10 @@ class DeformationSolver:
         self.current = 0
         self.V: PETSc.Vec | None = None
         self.evaluations = 0
+        self.method = method
+        self.steps = steps
         self.first_value: float | None = None  # shape energy where the last descent started
         _default_option(self.prefix + "tao_ls_type", "armijo")
-        if method == "sd":
-            # no quasi-Newton history: x -= step * R^-1 grad (7.3)
-            _default_option(self.prefix + "tao_lmvm_mat_lmvm_hist_size", "0")
         tao = PETSc.TAO().create(comm=lev.comm)
         tao.setOptionsPrefix(self.prefix)
         tao.setType("lmvm")
@@ -115,16 +115,17 @@ class DeformationSolver:
         self.current, self.V = i, V
         if not math.isfinite(self.tau[i]):
             self.tau[i] = self._initial_tau(i, u, V)
+        if self.method == "sd":
+            return self._steepest_descent(i, u)
         before = self.evaluations
         self.first_value = None
         self.tao.setSolution(u)
         self.tao.solve(u)
         reason = self.tao.getConvergedReason()
         its = self.tao.getIterationNumber()
-        status = self.tao.getSolutionStatus()
-        step = float(status[4])
+        step = compat.tao_step_length(self.tao)
         name = _TAO_REASONS.get(reason, str(reason))
-        if reason in (PETSc.TAO.Reason.DIVERGED_NAN,):
+        if reason == PETSc.TAO.Reason.DIVERGED_NAN:
             raise ConvergenceError(f"deformation {i} (-phi_): TAO {name} after {its} iterations")
         if its > 0 and step >= 1.0:
             self.tau[i] *= 2.0
@@ -133,6 +134,57 @@ class DeformationSolver:
         elif its == 0:
             self.tau[i] *= 0.1
         return DescentReport(its, self.evaluations - before, step, self.tau[i], name)
+
+    def _energy(self, i: int, u: PETSc.Vec, grad: PETSc.Vec | None = None) -> float:
+        self.evaluations += 1
+        return self.problem.objective(i, self.problem.shape_energy(i, u, self.V, grad=grad))
+
+    def _steepest_descent(self, i: int, u: PETSc.Vec) -> DescentReport:
+        """The paper's scheme (7.3): u -= tau R^-1 dE with Armijo's rule on tau: halve tau
+        while the decrease is below 1/4 of the linear estimate, else double it as often as the
+        condition still holds."""
+        before = self.evaluations
+        direction = u.duplicate()
+        trial = u.duplicate()
+        tau = self.tau[i]
+        energy = self._energy(i, u, self.gradient)
+        self.first_value = energy
+        its, reason = 0, "DIVERGED_MAXITS"
+
+        def armijo(t: float) -> tuple[bool, float]:
+            u.copy(trial)
+            trial.axpy(-t, direction)
+            value = self._energy(i, trial)
+            return math.isfinite(value) and energy - value >= 0.25 * t * slope, value
+
+        for _ in range(self.steps):
+            self.riesz.apply(self.gradient, direction)
+            slope = self.gradient.dot(direction)
+            if not slope > 0:
+                reason = "CONVERGED_GRADIENT"
+                break
+            ok, value = armijo(tau)
+            halvings = 0
+            while not ok and halvings < 40:
+                tau *= 0.5
+                halvings += 1
+                ok, value = armijo(tau)
+            if not ok:
+                reason = "DIVERGED_LS_FAILURE"
+                break
+            if halvings == 0:
+                while True:
+                    ok2, value2 = armijo(2.0 * tau)
+                    if not ok2:
+                        break
+                    tau, value = 2.0 * tau, value2
+            u.axpy(-tau, direction)
+            energy = self._energy(i, u, self.gradient)
+            its += 1
+        direction.destroy()
+        trial.destroy()
+        self.tau[i] = tau
+        return DescentReport(its, self.evaluations - before, tau, tau, reason)
 
     def destroy(self) -> None:
         self.tao.destroy()

@@ -122,6 +122,9 @@ class Averager:
             attrs[f"frame_matrix_{i}"] = s.frame.matrix
             attrs[f"frame_offset_{i}"] = s.frame.offset
             attrs[f"frame_units_{i}"] = s.frame.units
+            if s.input_shape is not None:
+                attrs[f"input_shape_{i}"] = np.asarray(s.input_shape)
+                attrs[f"input_affine_{i}"] = np.asarray(s.input_affine)
         return attrs
 
     def _prolongate(self, coarse: Level, fine: Level, V: PETSc.Vec, us: list):

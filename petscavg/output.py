@@ -3,8 +3,9 @@
 
 * datasets in natural C order, (ny, nx) or (nz, ny, nx), vector components last in x, y, z
   order (in 2D vectors have 3 components with z = 0, so that ParaView shows them as vectors);
-* node data: ``V``, and per shape i: ``input_i`` (v_i), ``mask_i`` (chi_i), ``displacement_i``
-  (Phi_i - x in units of Omega);
+* node data: ``V``, ``average_mask`` (mean of the deformed masks: the average object), and per
+  shape i: ``input_i`` (v_i), ``mask_i`` (chi_i), ``displacement_i`` (Phi_i - x in units of
+  Omega), ``deformed_mask_i`` (chi_i o Phi_i^-1);
 * cell data (one value per grid cell, at the cell centre), per shape: ``det_i``, ``length_i``
   (|D Phi_i|_2), ``area_i`` (|cof D Phi_i|_2, 3D only), ``energy_density_i`` (the weighted W);
 * root attributes: dimension, level, nodes, origin, spacing (x, y, z order), the parameters.
@@ -29,6 +30,7 @@ from petsc4py import PETSc  # noqa: E402
 from .grid import Level  # noqa: E402
 from .kernels import elasticity  # noqa: E402
 from .kernels.quadrature import q1_basis  # noqa: E402
+from .pushforward import deformed_mask  # noqa: E402
 
 
 def cell_diagnostics(level: Level, u: PETSc.Vec, omega_nodes: PETSc.Vec | None,
@@ -175,6 +177,15 @@ def write_level(path_stem: str, level: Level, V: PETSc.Vec, inputs: list, masks:
         writer.node_field(f"input_{i}", v)
         writer.node_field(f"mask_{i}", chi)
         writer.node_field(f"displacement_{i}", u, dof=level.dim)
+    pushed = [deformed_mask(level, u, chi) for chi, u in zip(masks, displacements)]
+    average = pushed[0].duplicate()
+    average.set(0.0)
+    for i, p in enumerate(pushed):
+        writer.node_field(f"deformed_mask_{i}", p)
+        average.axpy(1.0 / len(pushed), p)
+    writer.node_field("average_mask", average)
+    for vec in pushed + [average]:
+        vec.destroy()
     for i, (chi, u) in enumerate(zip(masks, displacements)):
         omega = None
         if not params.homogeneous:

@@ -41,6 +41,12 @@ class RieszMap:
         pc.setMGLevels(max(1, level.level - coarsest + 1))
         # Galerkin coarse operators have no petsc4py setter: give them as a default option
         _default_option(self.prefix + "pc_mg_galerkin", "both")
+        # smoothers that do not depend on the partition (parallel SOR is block-local, and
+        # Chebyshev estimates eigenvalues from a random right-hand side), so that the descent
+        # directions are the same on any number of ranks: damped Jacobi
+        _default_option(self.prefix + "mg_levels_ksp_type", "richardson")
+        _default_option(self.prefix + "mg_levels_ksp_richardson_scale", "0.6")
+        _default_option(self.prefix + "mg_levels_pc_type", "jacobi")
         ksp.setFromOptions()
         self.ksp = ksp
 

@@ -54,6 +54,10 @@ class MaskShape:
     spacing: float
     frame: Frame = None  # type: ignore[assignment]
     source: str = ""
+    # the input's own raster, when it had one: its shape in C order and the (d+1, d+1) affine
+    # from its index (i, j[, k]) = (x, y[, z]) order to physical coordinates
+    input_shape: Optional[tuple] = None
+    input_affine: Optional[np.ndarray] = None
     _sdf: Optional[np.ndarray] = field(default=None, repr=False)
 
     def __post_init__(self) -> None:

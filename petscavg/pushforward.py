@@ -1,0 +1,44 @@
+"""Push-forward of the object masks onto the average: chi_i o Phi_i^-1.
+
+Each deformed mask shows where object i lands under its deformation; their mean is the
+average object, whose boundary is the average shape (the surface written for 3D results, the
+masks written as NIfTI).  Every rank inverts Phi_i at its own nodes, gathering the displacement
+and the mask on the box its preimages can reach (|x - y| <= max |u|).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from petsc4py import PETSc
+
+from .composition import BoxGather
+from .grid import Level
+from .kernels.interpolation import pullback_inverse
+
+
+def deformed_mask(level: Level, u: PETSc.Vec, chi: PETSc.Vec) -> PETSc.Vec:
+    """chi o Phi^-1 at the nodes, with Phi = x + u.  Collective."""
+    d = level.dim
+    reach = u.norm(PETSc.NormType.INFINITY)
+    margin = int(math.ceil(reach / level.h)) + 2
+    lo_own, shape_own = level.owned_box()
+    lo = np.maximum(0, lo_own - margin)
+    hi = np.minimum(level.n - 1, lo_own + shape_own - 1 + margin)
+    gather = BoxGather(level)
+    box_lo, box_shape = gather.box(lo, hi)
+    comps = []
+    component = level.da.createGlobalVec()
+    for k in range(d):
+        u.strideGather(k, component)
+        comps.append(gather.gather(component))
+    component.destroy()
+    ubox = np.ascontiguousarray(np.stack(comps))
+    fbox = gather.gather(chi)
+    gather.destroy()
+    values = pullback_inverse(level.node_coordinates(), ubox, fbox, box_lo, box_shape, d,
+                              level.h, level.n, 50)
+    out = level.da.createGlobalVec()
+    out.setArray(values)
+    return out

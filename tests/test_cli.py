@@ -1,0 +1,113 @@
+"""The command-line program, run as a user runs it (a subprocess, 1 and 2 ranks)."""
+
+import json
+import os
+import xml.etree.ElementTree as ET
+
+import h5py
+import numpy as np
+import pytest
+
+from problems import bend_angle, run_cli
+
+SMALL = ["-level", "5", "-coarse_level", "4", "-max_it", "6", "-figures", "0"]
+
+
+@pytest.mark.parametrize("ranks", [1, 2])
+@pytest.mark.parametrize("args, message", [
+    (["-elastic_domain", "rubber"], "-elastic_domain rubber"),
+    (["-weights", "1,-1"], "non-negative"),
+    (["-weights", "1,2,3"], "3 weights for 2 shapes"),
+    (["-eps_factor", "0"], "-eps_factor"),
+    (["-mu", "-1"], "-mu"),
+    (["-level", "3"], "below -coarse_level"),
+    (["-level", "five"], "expected an integer"),
+    (["-shapes", "bar:abc"], "angle must be a number"),
+    (["-shapes", "blob:3"], "no such file"),
+    (["-descent", "newton"], "-descent newton"),
+])
+def test_bad_input_one_line_per_rank(tmp_path, ranks, args, message):
+    result = run_cli(["-outdir", str(tmp_path / "out"), *args], ranks=ranks, timeout=120)
+    assert result.returncode != 0
+    lines = [ln for ln in result.stderr.splitlines() if ln.startswith("petscavg: error:")]
+    assert len(lines) == ranks, result.stderr
+    assert all(message in ln for ln in lines), lines
+    assert "Traceback" not in result.stderr
+    assert not (tmp_path / "out" / "summary.json").exists()
+
+
+def test_help():
+    result = run_cli(["-help"])
+    assert result.returncode == 0
+    assert "-coarse_level" in result.stdout and "average.xdmf" in result.stdout
+
+
+@pytest.fixture(scope="module")
+def small_runs(tmp_path_factory):
+    """The default bars at 33^2 on 1 and 2 ranks."""
+    out = {}
+    for ranks in (1, 2):
+        outdir = tmp_path_factory.mktemp(f"bars{ranks}")
+        result = run_cli(["-outdir", str(outdir), *SMALL], ranks=ranks)
+        assert result.returncode == 0, result.stderr
+        out[ranks] = (outdir, result)
+    return out
+
+
+def test_output_contract(small_runs):
+    outdir, result = small_runs[2]
+    assert "L5 it   1" in result.stdout  # one progress line per alternation
+    for stem in ("average", "average_level4", "average_level5"):
+        assert (outdir / f"{stem}.h5").exists() and (outdir / f"{stem}.xdmf").exists()
+    assert not list(outdir.glob("*.partial"))
+    with h5py.File(outdir / "average.h5", "r") as f:
+        n = 33
+        assert f["V"].shape == (n, n)
+        for i in (0, 1):
+            assert f[f"input_{i}"].shape == (n, n)
+            assert f[f"mask_{i}"].shape == (n, n)
+            assert f[f"displacement_{i}"].shape == (n, n, 3)
+            assert np.all(f[f"displacement_{i}"][..., 2] == 0)
+            for name in ("det", "length", "energy_density"):
+                assert f[f"{name}_{i}"].shape == (n - 1, n - 1)
+            assert np.all(f[f"det_{i}"][...] > 0)
+        assert f.attrs["level"] == 5 and f.attrs["dimension"] == 2
+        assert np.allclose(f.attrs["spacing"], 1 / 32) and np.allclose(f.attrs["origin"], 0)
+        params = json.loads(f.attrs["parameters"])
+        assert params["gamma"] == 1e7
+        # the soft exterior: V ~ 1 far from the shapes, masks in [0, 1]
+        assert 0.95 < f["V"][0, 0] <= 1.0 + 1e-9
+        assert f["mask_0"][...].min() >= 0 and f["mask_0"][...].max() <= 1
+    root = ET.parse(outdir / "average.xdmf").getroot()
+    topo = root.find(".//Topology")
+    assert topo.get("TopologyType") == "3DCoRectMesh" and topo.get("Dimensions") == "1 33 33"
+    names = {a.get("Name") for a in root.iter("Attribute")}
+    assert {"V", "displacement_0", "det_1"} <= names
+    summary = json.loads((outdir / "summary.json").read_text())
+    assert summary["complete"] and summary["ranks"] == 2
+    assert [lv["level"] for lv in summary["levels"]] == [4, 5]
+    assert summary["petsc_version"].count(".") == 2
+    assert len(summary["history"]) == sum(lv["alternations"] for lv in summary["levels"])
+
+
+def test_same_result_on_1_and_2_ranks(small_runs):
+    (out1, _), (out2, _) = small_runs[1], small_runs[2]
+    s1 = json.loads((out1 / "summary.json").read_text())
+    s2 = json.loads((out2 / "summary.json").read_text())
+    e1, e2 = s1["history"][-1]["energy"], s2["history"][-1]["energy"]
+    assert abs(e1 - e2) <= 1e-6 * abs(e1), (e1, e2)
+    with h5py.File(out1 / "average.h5", "r") as f1, h5py.File(out2 / "average.h5", "r") as f2:
+        assert np.allclose(f1["V"][...], f2["V"][...], atol=1e-6)
+
+
+@pytest.mark.slow
+def test_bars_bend_angle_like_the_paper(tmp_path):
+    """Figure 2.4: the average of a straight and a 118 degree bar bends by about 150 degrees."""
+    outdir = tmp_path / "bars"
+    result = run_cli(["-outdir", str(outdir), "-level", "7", "-figures", "0"], ranks=2)
+    assert result.returncode == 0, result.stderr
+    angle_straight = bend_angle(str(outdir / "average.h5"), "bar:180", 0)
+    angle_folded = bend_angle(str(outdir / "average.h5"), "bar:118", 1)
+    assert 140 <= angle_straight <= 160, angle_straight
+    # both inputs are mapped onto the same average
+    assert abs(angle_straight - angle_folded) < 5, (angle_straight, angle_folded)
