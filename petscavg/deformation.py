@@ -11,8 +11,8 @@ a line search; the objective returns the derivative (a dual vector) and the H1 R
 
 det D Phi <= 0 is infinite energy: the Armijo line search (default ``-phi_tao_ls_type armijo``)
 backs off from it and never accepts a fold.  Each shape keeps a step scale tau_i, the paper's
-step size: the objective is tau_i E_i, so TAO's unit first step is the paper's tau; tau_i is
-doubled after an unreduced step and shrunk with the accepted step otherwise.
+step size: the objective is tau_i E_i, so TAO's unit first step is tau_i R^-1 dE; tau_i is
+doubled when TAO accepted the full first step and set to the accepted one otherwise.
 """
 
 from __future__ import annotations
@@ -62,6 +62,7 @@ class DeformationSolver:
         self.riesz = riesz
         lev = problem.level
         self.gradient = lev.dav.createGlobalVec()
+        self._first_step: float | None = None
         self.tau = [math.nan] * problem.n_shapes
         self.current = 0
         self.V: PETSc.Vec | None = None
@@ -77,6 +78,7 @@ class DeformationSolver:
         tao.setMaximumIterations(steps)
         tao.setTolerances(gatol=0.0, grtol=0.0, gttol=0.0)
         tao.setLMVMH0(riesz.matrix)
+        tao.setMonitor(self._monitor)
         tao.setFromOptions()
         x = lev.dav.createGlobalVec()
         tao.setSolution(x)
@@ -101,6 +103,11 @@ class DeformationSolver:
         g.scale(self.tau[i])
         return self.tau[i] * value
 
+    def _monitor(self, tao) -> None:
+        its = tao.getIterationNumber()
+        if its == 1:
+            self._first_step = compat.tao_step_length(tao)
+
     def _initial_tau(self, i: int, u: PETSc.Vec, V: PETSc.Vec) -> float:
         """A step whose first trial moves points by about h/2 (resolution independent)."""
         self.problem.shape_energy(i, u, V, grad=self.gradient)
@@ -119,6 +126,7 @@ class DeformationSolver:
             return self._steepest_descent(i, u)
         before = self.evaluations
         self.first_value = None
+        self._first_step = None
         self.tao.setSolution(u)
         self.tao.solve(u)
         reason = self.tao.getConvergedReason()
@@ -127,12 +135,10 @@ class DeformationSolver:
         name = _TAO_REASONS.get(reason, str(reason))
         if reason == PETSc.TAO.Reason.DIVERGED_NAN:
             raise ConvergenceError(f"deformation {i} (-phi_): TAO {name} after {its} iterations")
-        if its > 0 and step >= 1.0:
-            self.tau[i] *= 2.0
-        elif its > 0 and step > 0:
-            self.tau[i] *= max(step, 1e-3)
-        elif its == 0:
-            self.tau[i] *= 0.1
+        # the paper's rule on the first step of the descent: double tau when TAO took the
+        # full first step, else keep the step it accepted
+        first = self._first_step if self._first_step is not None else step
+        self.tau[i] *= 2.0 if first >= 1.0 else max(first, 1e-3)
         return DescentReport(its, self.evaluations - before, step, self.tau[i], name)
 
     def _energy(self, i: int, u: PETSc.Vec, grad: PETSc.Vec | None = None) -> float:

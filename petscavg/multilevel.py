@@ -162,6 +162,7 @@ class Averager:
         V_old = V.duplicate()
         u_old = [u.duplicate() for u in us]
         converged = False
+        quiet = 0  # consecutive alternations with a change below the threshold
         it = 0
         min_det: list = []
         energy = math.nan
@@ -197,7 +198,8 @@ class Averager:
                     seconds=time.perf_counter() - t0)
                 self.history.append(record)
                 log.info(record.line())
-                if change < prm.threshold:
+                quiet = quiet + 1 if change < prm.threshold else 0
+                if quiet >= 2:  # twice in a row: a single slow alternation is not convergence
                     converged = True
                     break
         finally:
