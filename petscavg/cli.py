@@ -78,6 +78,28 @@ def load_shapes(params, comm) -> list:
     return shapes
 
 
+def performance(mpi, params) -> dict:
+    """Peak memory per rank, kernel throughput and (with -bench) the triad bandwidth."""
+    from .benchmark import peak_memory_mb, triad_bandwidth
+    from .energy import KERNEL_STATS as k
+
+    perf = {
+        "peak_memory_mb_per_rank": mpi.allgather(peak_memory_mb()),
+        "kernel_calls_per_rank": mpi.allgather(k.calls),
+        "kernel_points_per_rank": mpi.allgather(k.points),
+        "kernel_seconds_per_rank": mpi.allgather(k.seconds),
+        "kernel_ns_per_point": 1e9 * k.seconds / max(k.points, 1),
+        "kernel_gb_per_s": k.bytes / max(k.seconds, 1e-30) / 1e9,
+        "kernel_per_level": {str(lv): {"calls": c, "points": p, "ns_per_point": 1e9 * s / max(p, 1)}
+                             for lv, (c, p, s) in k.per_level.items()},
+    }
+    from petsc4py import PETSc
+
+    if PETSc.Options().getBool("bench", False):
+        perf["triad_gb_per_s_per_rank"] = mpi.allgather(triad_bandwidth())
+    return perf
+
+
 def run(files: list[str], want_help: bool) -> int:
     comm = PETSc.COMM_WORLD
     mpi = comm.tompi4py()
@@ -103,6 +125,7 @@ def run(files: list[str], want_help: bool) -> int:
                  f"{shapes[0].dim}), {mpi.size} ranks, output {params.outdir}")
         averager = Averager(params, shapes, comm)
         summary = averager.run(write=True)
+        summary["performance"] = performance(mpi, params)
         summary["complete"] = True
         output.write_summary(os.path.join(params.outdir, "summary.json"), summary, mpi)
         if params.figures:

@@ -16,7 +16,8 @@ v-step (``vsystem``) is the exact minimiser of the very energy the deformation s
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 
 import numpy as np
 from mpi4py import MPI
@@ -34,6 +35,20 @@ class ShapeEnergy:
     elastic: float
     mismatch: float
     min_det: float
+
+
+@dataclass
+class KernelStats:
+    """Work of the energy-and-gradient kernel on this rank (for the benchmark)."""
+
+    calls: int = 0
+    points: int = 0
+    seconds: float = 0.0
+    bytes: float = 0.0
+    per_level: dict = field(default_factory=dict)
+
+
+KERNEL_STATS = KernelStats()
 
 
 class LevelProblem:
@@ -93,10 +108,12 @@ class LevelProblem:
         vbox, lo, shape = self._box_values(i, ug, V)
         want = grad is not None
         g = np.zeros((lev.num_ghost, lev.dim, 2)) if want else np.zeros((1, lev.dim, 2))
+        t0 = time.perf_counter()
         w, f, mindet = assembly.shape_energy(
             ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, lev.dN, self.omega[i],
             self.va[i], self.vb[i], vbox, lo, shape, lev.dim, lev.h, lev.n,
             self.material, want, g)
+        self._count(time.perf_counter() - t0, ug, g if want else None)
         comm = lev.comm.tompi4py()
         w, f = comm.allreduce(np.array([w, f]), op=MPI.SUM)
         mindet = comm.allreduce(mindet, op=MPI.MIN)
@@ -108,6 +125,22 @@ class LevelProblem:
             lev.dav.localToGlobal(loc, grad, addv=PETSc.InsertMode.ADD_VALUES)
             lev.dav.restoreLocalVec(loc)
         return ShapeEnergy(float(w), float(f) / self.eps, float(mindet))
+
+    def _count(self, seconds: float, ug: np.ndarray, g) -> None:
+        lev = self.level
+        points = lev.num_cells * lev.wq.size
+        stats = KERNEL_STATS
+        stats.calls += 1
+        stats.points += points
+        stats.seconds += seconds
+        # compulsory traffic: u, the per-point inputs (omega, va, vb), corner table, gradient
+        traffic = ug.nbytes + 3 * 8 * points + lev.corner.nbytes + (g.nbytes if g is not None
+                                                                    else 0)
+        stats.bytes += traffic
+        per = stats.per_level.setdefault(lev.level, [0, 0, 0.0])
+        per[0] += 1
+        per[1] += points
+        per[2] += seconds
 
     def length(self, V: PETSc.Vec) -> float:
         """L[V] (without the factor mu).  Collective."""

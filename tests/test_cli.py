@@ -111,3 +111,35 @@ def test_bars_bend_angle_like_the_paper(tmp_path):
     assert 140 <= angle_straight <= 160, angle_straight
     # both inputs are mapped onto the same average
     assert abs(angle_straight - angle_folded) < 5, (angle_straight, angle_folded)
+
+
+def _png(path, array):
+    from PIL import Image
+
+    Image.fromarray(np.asarray(array, dtype=np.uint8)).save(path)
+    return str(path)
+
+
+@pytest.mark.parametrize("ranks", [1, 2])
+def test_bad_input_files(tmp_path, ranks):
+    disc = np.zeros((64, 64))
+    yy, xx = np.mgrid[:64, :64]
+    disc[(yy - 32) ** 2 + (xx - 30) ** 2 < 15**2] = 255
+    good = _png(tmp_path / "disc.png", disc)
+    cases = {
+        "empty": ([_png(tmp_path / "black.png", np.zeros((64, 64))), good], "black.png"),
+        "full": ([_png(tmp_path / "white.png", np.full((64, 64), 255)), good], "white.png"),
+        "missing": ([str(tmp_path / "nothere.png"), good], "nothere.png"),
+        "format": ([str(tmp_path / "shape.xyz"), good], "shape.xyz"),
+        "mixed": ([good, str(tmp_path / "vol.npy")], "vol.npy"),
+    }
+    (tmp_path / "shape.xyz").write_text("1 2 3\n")
+    np.save(tmp_path / "vol.npy", np.pad(np.ones((6, 6, 6)), 4))
+    for name, (files, culprit) in cases.items():
+        out = tmp_path / f"out-{name}"
+        result = run_cli([*files, "-outdir", str(out), "-level", "5"], ranks=ranks, timeout=120)
+        lines = [ln for ln in result.stderr.splitlines() if ln.startswith("petscavg: error:")]
+        assert result.returncode == 2, (name, result.stderr)
+        assert len(lines) == ranks and all(culprit in ln for ln in lines), (name, lines)
+        assert "Traceback" not in result.stderr
+        assert not out.exists() or not (out / "summary.json").exists()
