@@ -29,6 +29,10 @@ from .vstep import PhaseFieldSolver
 
 log = logging.getLogger(__name__)
 
+# -log_view shows where the time goes, per half-step
+EVENTS = {name: PETSc.Log.Event(f"petscavg:{name}") for name in
+          ("inputs", "v-step", "phi-step", "energy", "output", "prolongation")}
+
 
 @dataclass
 class Alternation:
@@ -103,14 +107,18 @@ class Averager:
                     stems = [os.path.join(prm.outdir, f"average_level{level.level}")]
                     if finest:
                         stems.append(os.path.join(prm.outdir, "average"))
+                    EVENTS["output"].begin()
                     for stem in stems:
                         output.write_level(stem, level, V, inputs, masks, us, prm,
                                            self._frame_attrs())
+                    EVENTS["output"].end()
                 destroy_all(inputs + masks)
                 if finest:
                     self.result = {"V": V, "displacements": us, "level": level}
                     break
+                EVENTS["prolongation"].begin()
                 V_prev, u_prev = self._prolongate(level, levels[k + 1], V, us)
+                EVENTS["prolongation"].end()
         finally:
             self.seconds = time.perf_counter() - t_start
         return self.summary()
@@ -147,8 +155,10 @@ class Averager:
         prm = self.params
         t_level = time.perf_counter()
         eps = prm.eps_factor * level.h
+        EVENTS["inputs"].begin()
         inputs, masks = input_fields(level, self.shapes, eps)
         problem = LevelProblem(level, prm, inputs, masks)
+        EVENTS["inputs"].end()
         if V is None:
             V = level.da.createGlobalVec()
             V.set(1.0)
@@ -172,14 +182,20 @@ class Averager:
                 V.copy(V_old)
                 for u, uo in zip(us, u_old):
                     u.copy(uo)
+                EVENTS["v-step"].begin()
                 v_its = vsolver.solve(us, V)
+                EVENTS["v-step"].end()
                 length = problem.length(V)
                 reports, after_v = [], []
+                EVENTS["phi-step"].begin()
                 for i, u in enumerate(us):
                     report = descent.descend(i, u, V)
                     reports.append(report)
                     after_v.append(descent.first_value)
+                EVENTS["phi-step"].end()
+                EVENTS["energy"].begin()
                 terms = [problem.shape_energy(i, u, V) for i, u in enumerate(us)]
+                EVENTS["energy"].end()
                 energy = problem.total(terms, length)
                 V_old.aypx(-1.0, V)
                 change = _rms(V_old, nodes)
