@@ -60,7 +60,11 @@ def load_shapes(params, comm) -> list:
         else:
             from .readers import expand_inputs, read_shapes
 
-            shapes = read_shapes(expand_inputs(files), resolution=resolution)
+            shapes = read_shapes(
+                expand_inputs(files), resolution=resolution, margin=params.margin,
+                align=params.align, label=params.label, components=params.components,
+                threshold=None if params.grey_threshold == -1.0 else params.grey_threshold,
+                grey=params.grey)
         dims = {s.dim for s in shapes}
         if len(dims) > 1:
             raise UserError("inputs mix 2D and 3D shapes")

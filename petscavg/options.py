@@ -48,6 +48,13 @@ OPTIONS = [
     ("threshold", float, 2e-4, "stop a level when the change of (V, Phi_i) is below this"),
     ("max_it", int, 60, "maximum alternations per level"),
     ("resolution", int, 0, "raster resolution of the input masks (default 2^L + 1)"),
+    ("align", str, "centroid", "pre-alignment of file inputs: none, centroid or principal"),
+    ("margin", float, 0.1, "free space around the inputs' common box (fraction of its side)"),
+    ("label", str, "nonzero", "labels of label volumes that make the object: nonzero or 1,2,..."),
+    ("components", int, 0, "keep the n largest connected components of each mask (0: all)"),
+    ("grey_threshold", float, -1.0, "grey threshold in [0, 1] of the normalised image (-1: Otsu)"),
+    ("grey", bool, False, "segment grey images (Ambrosio-Tortorelli, -seg_* options) "
+     "instead of thresholding them"),
     ("monitor_output", int, 0, "also write a time series every N alternations (0: never)"),
     ("figures", bool, True, "write PNG figures of the result"),
 ]
@@ -83,6 +90,12 @@ class Parameters:
     threshold: float = 2e-4
     max_it: int = 60
     resolution: int = 0
+    align: str = "centroid"
+    margin: float = 0.1
+    label: str = "nonzero"
+    components: int = 0
+    grey_threshold: float = -1.0
+    grey: bool = False
     monitor_output: int = 0
     figures: bool = True
     options_files: list = field(default_factory=list)
@@ -149,6 +162,15 @@ class Parameters:
             raise UserError("-max_it must be at least 1")
         if not self.threshold >= 0:
             raise UserError("-threshold must be non-negative")
+        if self.align not in ("none", "centroid", "principal"):
+            raise UserError(f"-align {self.align}: expected none, centroid or principal")
+        if not 0 <= self.margin < 1:
+            raise UserError(f"-margin {self.margin}: must be in [0, 1)")
+        if self.components < 0:
+            raise UserError("-components must be non-negative")
+        if self.grey_threshold != -1.0 and not 0 <= self.grey_threshold <= 1:
+            raise UserError(f"-grey_threshold {self.grey_threshold}: must be in [0, 1] "
+                            "(or -1: Otsu)")
         if not self.shape_list():
             raise UserError("no input shapes (-shapes or files on the command line)")
 
@@ -210,6 +232,10 @@ def usage() -> str:
     ]
     for name, kind, default, text in OPTIONS:
         lines.append(f"  -{name:<16s} {text} ({default!r})")
+    from .segmentation import DEFAULTS as seg
+
+    for name, value in seg.items():
+        lines.append(f"  -seg_{name:<12s} segmentation of grey images, (4.1) ({value!r})")
     lines += [
         "",
         "solver options: -v_ksp_* (phase-field system), -phi_tao_* (deformations),",

@@ -19,6 +19,14 @@ Formats
 
 ``components=k > 0`` keeps the k largest connected components (26- / 8-connectivity).
 
+With ``grey=True`` (or the option ``-grey 1``) an image keeps its grey values as well: the
+shape is a :class:`~petscavg.segmentation.GreyShape` whose mask is the thresholded image as
+above and whose grey raster (scaled so that the mean grey value of the background is 0 and
+that of the object 1, whichever phase is brighter in the image) is resampled in the same
+way (anti-aliased, linear interpolation, border values continued); its input phase fields come
+from the Ambrosio-Tortorelli segmentation of the grey values on each level.  Other inputs are
+read as masks.
+
 Physical coordinates (always listed in (x, y[, z]) order)
 -------------------------------------------------------
 * Images and 2D arrays: the pixel in row r, column c has its centre at x = c, y = r (unit
@@ -151,6 +159,14 @@ class _Source:
     offset: Optional[np.ndarray] = None
     points: Optional[np.ndarray] = None
     triangles: Optional[np.ndarray] = None
+    # the input's own whole raster (see _own_raster); None for meshes
+    raster_shape: Optional[tuple] = None
+    raster_affine: Optional[np.ndarray] = None
+    # grey images read with grey=True: the whole grey raster (scaled: background 0, object 1;
+    # not cropped, so its index 0 sits at grey_offset) and the mask's threshold in its units
+    grey: Optional[np.ndarray] = None
+    grey_offset: Optional[np.ndarray] = None
+    grey_threshold: float = 0.5
 
     @property
     def is_mesh(self) -> bool:
@@ -233,14 +249,7 @@ def _threshold_intensity(path: str, intensity: np.ndarray, threshold: Optional[f
     if not hi > lo:
         raise UserError(f"{path}: the image is uniform (every value is {lo:g}): no object")
     norm = (intensity - lo) / (hi - lo)
-    if threshold is None:
-        if np.count_nonzero((norm > 0) & (norm < 1)) == 0:
-            t = 0.5
-        else:
-            from skimage.filters import threshold_otsu
-            t = float(threshold_otsu(norm))
-    else:
-        t = threshold
+    t = _intensity_threshold(norm, threshold)
     bright = norm > t
     if border_rule:
         edges = [bright[0], bright[-1], bright[1:-1, 0], bright[1:-1, -1]]
@@ -248,6 +257,16 @@ def _threshold_intensity(path: str, intensity: np.ndarray, threshold: Optional[f
         if border.mean() > 0.5:
             return ~bright
     return bright
+
+
+def _intensity_threshold(norm: np.ndarray, threshold: Optional[float]) -> float:
+    """``threshold``, or Otsu's threshold of normalised intensities (1/2 for two values)."""
+    if threshold is not None:
+        return threshold
+    if np.count_nonzero((norm > 0) & (norm < 1)) == 0:
+        return 0.5
+    from skimage.filters import threshold_otsu
+    return float(threshold_otsu(norm))
 
 
 def _crop(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -307,7 +326,7 @@ def _luma(rgb: np.ndarray) -> np.ndarray:
 
 
 def _read_image(path: str, labels: Optional[np.ndarray], threshold: Optional[float],
-                components: int) -> _Source:
+                components: int, keep_grey: bool = False) -> _Source:
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -339,7 +358,28 @@ def _read_image(path: str, labels: Optional[np.ndarray], threshold: Optional[flo
             grey = alpha
         mask = _threshold_intensity(path, grey, threshold, border_rule=True)
         what = "thresholding"
-    return _raster_source(path, mask, _reversal(2), np.zeros(2), "pixel", components, what)
+    source = _raster_source(path, mask, _reversal(2), np.zeros(2), "pixel", components, what)
+    if keep_grey and labels is None:
+        _keep_grey(source, grey, mask, threshold)
+    return _own_raster(source, grey.shape, np.eye(3))
+
+
+def _keep_grey(source: _Source, grey: np.ndarray, mask: np.ndarray,
+               threshold: Optional[float]) -> None:
+    """Attach the grey raster of an image to its source, scaled so that the mean of the
+    background is 0 and the mean of the object 1.
+
+    ``mask`` is the image thresholded (before cropping).  Scaling by the two classes' means
+    rather than by min..max makes the edge contrast 1 whatever the noise's outliers, and
+    makes the object bright also when it is the darker phase.
+    """
+    lo, hi = float(grey.min()), float(grey.max())
+    norm = (grey - lo) / (hi - lo)  # not uniform: the thresholding has checked
+    t = _intensity_threshold(norm, threshold)
+    inside, outside = float(norm[mask].mean()), float(norm[~mask].mean())
+    source.grey = np.ascontiguousarray((norm - outside) / (inside - outside), dtype=np.float64)
+    source.grey_offset = np.zeros(grey.ndim)
+    source.grey_threshold = (t - outside) / (inside - outside)
 
 
 def _read_nifti(path: str, labels: Optional[np.ndarray], threshold: Optional[float],
@@ -361,8 +401,10 @@ def _read_nifti(path: str, labels: Optional[np.ndarray], threshold: Optional[flo
         raise UserError(f"{path}: cannot read the NIfTI file ({_one_line(err)})") from None
     units = unit if unit and unit != "unknown" else "mm"
     mask, what = _volume_mask(path, values, labels, threshold)
-    return _raster_source(path, mask, img.affine[:3, :3], img.affine[:3, 3], units,
-                          components, what)
+    source = _raster_source(path, mask, img.affine[:3, :3], img.affine[:3, 3], units,
+                            components, what)
+    # nibabel's array is indexed (i, j, k): its C-order (z, y, x) shape is the reverse
+    return _own_raster(source, img.shape[::-1], img.affine)
 
 
 def _volume_mask(path: str, values: np.ndarray, labels: Optional[np.ndarray],
@@ -406,8 +448,9 @@ def _read_array(path: str, key: Optional[str], labels: Optional[np.ndarray],
     if values.ndim not in (2, 3):
         raise UserError(f"{shown}: an array must be 2D or 3D, this one has shape {values.shape}")
     mask, what = _volume_mask(shown, values, labels, threshold)
-    return _raster_source(shown, mask, _reversal(values.ndim), np.zeros(values.ndim), "voxel",
-                          components, what)
+    source = _raster_source(shown, mask, _reversal(values.ndim), np.zeros(values.ndim), "voxel",
+                            components, what)
+    return _own_raster(source, values.shape, np.eye(values.ndim + 1))
 
 
 def _read_hdf5(path: str, key: Optional[str]) -> np.ndarray:
@@ -521,12 +564,12 @@ def _open_edges(triangles: np.ndarray) -> tuple[int, int, int]:
 
 
 def _read_source(path: str, labels: Optional[np.ndarray], threshold: Optional[float],
-                 components: int, dim: Optional[int]) -> _Source:
+                 components: int, dim: Optional[int], grey: bool = False) -> _Source:
     file, key = _split_dataset(path)
     _check_file(file)
     suffix = _suffix(file)
     if suffix in IMAGE_SUFFIXES:
-        return _read_image(file, labels, threshold, components)
+        return _read_image(file, labels, threshold, components, keep_grey=grey)
     if suffix in NIFTI_SUFFIXES:
         return _read_nifti(file, labels, threshold, components)
     if suffix in ARRAY_SUFFIXES:
@@ -543,6 +586,22 @@ def _is_meshio_suffix(path: str) -> bool:
 
     low = os.path.basename(path).lower()
     return any(low.endswith(ext) for ext in meshio.extension_to_filetypes)
+
+
+# ---------------------------------------------------------------------------------------------
+# The input's own raster, for output resampled back onto it (petscavg.nifti)
+
+
+def _own_raster(source: _Source, shape: tuple, affine: np.ndarray) -> _Source:
+    """Record the whole raster the input was read from (before cropping) on ``source``.
+
+    ``shape`` is its C-order shape, (y, x) or (z, y, x); ``affine`` the (d+1, d+1) map from
+    its index in (x, y[, z]) order to physical coordinates (module docstring): the identity
+    for images and arrays, the canonical-orientation affine for NIfTI.
+    """
+    source.raster_shape = tuple(int(n) for n in shape)
+    source.raster_affine = np.array(affine, dtype=float)
+    return source
 
 
 # ---------------------------------------------------------------------------------------------
@@ -706,6 +765,28 @@ def _resample_raster(source: _Source, frame_matrix: np.ndarray, frame_offset: np
     return values > 0.5
 
 
+def _resample_grey(source: _Source, frame_matrix: np.ndarray, frame_offset: np.ndarray,
+                   resolution: int) -> np.ndarray:
+    """The grey raster resampled like ``_resample_raster``, border values continued."""
+    d = source.dim
+    h = 1.0 / (resolution - 1)
+    inv = np.linalg.inv(source.matrix)
+    matrix = inv @ frame_matrix @ (h * _reversal(d))
+    offset = inv @ (frame_offset - source.grey_offset)
+    factor = np.linalg.norm(matrix, axis=1)
+    sigma = np.maximum(0.5, (factor - 1.0) / 2.0)
+    field = ndimage.gaussian_filter(source.grey, sigma, mode="nearest", truncate=3.0)
+    return ndimage.affine_transform(field, matrix, offset, output_shape=(resolution,) * d,
+                                    order=1, mode="nearest", prefilter=False)
+
+
+def _grey_option() -> bool:
+    """The option ``-grey`` (default false): segment grey images instead of thresholding."""
+    from petsc4py import PETSc
+
+    return bool(PETSc.Options().getBool("grey", False))
+
+
 def _voxelize_mesh(source: _Source, frame_matrix: np.ndarray, frame_offset: np.ndarray,
                    resolution: int) -> np.ndarray:
     """Inside/outside of a mesh source at the resolution^3 nodes of Omega."""
@@ -735,7 +816,8 @@ def _mesh_moment_raster(source: _Source, resolution: int,
 
 def read_shapes(paths: list[str], *, resolution: int, margin: float = 0.1,
                 align: str = "centroid", label: str = "nonzero", components: int = 0,
-                threshold: Optional[float] = None, dim: Optional[int] = None) -> list[MaskShape]:
+                threshold: Optional[float] = None, dim: Optional[int] = None,
+                grey: Optional[bool] = None) -> list[MaskShape]:
     """Read all inputs, place them in one common frame and return one MaskShape per input.
 
     ``resolution``: nodes per direction covering Omega (at least 3); ``margin``: free space on
@@ -743,7 +825,9 @@ def read_shapes(paths: list[str], *, resolution: int, margin: float = 0.1,
     "centroid" or "principal" (see :mod:`petscavg.frame`); ``label``: "nonzero" or a comma
     list of label values for label maps; ``components``: keep the k largest connected
     components (0: all); ``threshold``: grey-level threshold in [0, 1] (None: Otsu);
-    ``dim``: force 2 or 3 (default: that of the first input; all inputs must agree).
+    ``dim``: force 2 or 3 (default: that of the first input; all inputs must agree);
+    ``grey``: return images as GreyShape objects that keep their grey values (module
+    docstring; None: the option ``-grey``, default false).
 
     Every shape has ``origin = 0``, ``spacing = 1 / (resolution - 1)`` and a ``frame`` mapping
     Omega to the input's original physical coordinates (module docstring).  User mistakes
@@ -767,10 +851,14 @@ def read_shapes(paths: list[str], *, resolution: int, margin: float = 0.1,
     labels = _parse_labels(label)
     if labels is not None and threshold is not None:
         raise UserError("give either a label selection or a threshold, not both")
+    if grey is None:
+        grey = _grey_option()
 
     sources: list[_Source] = []
     for path in paths:
-        source = _read_source(path, labels, threshold, int(components), dim)
+        source = _read_source(path, labels, threshold, int(components), dim, grey=bool(grey))
+        if grey and source.grey is None:
+            logger.warning("%s: grey values are kept for images only; read as a mask", path)
         if dim is not None and source.dim != dim:
             raise UserError(f"{path}: the input is {source.dim}D but {dim}D was asked for")
         if sources and source.dim != sources[0].dim:
@@ -808,7 +896,16 @@ def read_shapes(paths: list[str], *, resolution: int, margin: float = 0.1,
                     "mesh" if source.is_mesh else "raster", 100.0 * mask.mean(),
                     f"{box.side / (resolution - 1):.4g} {source.units}")
         file, key = _split_dataset(source.path)
-        shapes.append(MaskShape(name=source.path, mask=mask, origin=np.zeros(d),
-                                spacing=1.0 / (resolution - 1), frame=frame,
-                                source=os.path.abspath(file) + (f":{key}" if key else "")))
+        placed = dict(name=source.path, mask=mask, origin=np.zeros(d),
+                      spacing=1.0 / (resolution - 1), frame=frame,
+                      source=os.path.abspath(file) + (f":{key}" if key else ""),
+                      input_shape=source.raster_shape, input_affine=source.raster_affine)
+        if source.grey is not None:
+            from .segmentation import GreyShape
+
+            shapes.append(GreyShape(**placed, threshold=source.grey_threshold,
+                                    grey=_resample_grey(source, frame.matrix, frame.offset,
+                                                        resolution)))
+        else:
+            shapes.append(MaskShape(**placed))
     return shapes

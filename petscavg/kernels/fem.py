@@ -1,0 +1,93 @@
+"""Q1 finite elements with variable coefficients, compiled with numba (no PETSc).
+
+The weighted mass and stiffness matrices of the Ambrosio-Tortorelli segmentation (4.1),
+
+    M[m]_ab = int m phi_a phi_b dx,        L[s]_ab = int s grad phi_a . grad phi_b dx,
+
+are integrated with the weights m and s given at the Gauss points of one rank's owned cells,
+so that v^T M[m] v and u^T L[s] u are exactly the quadratures of int m v^2 and
+int s |grad u|^2 that the energy uses.  The result is a 3^d stencil over the node box of the
+owned cells, in the layout of ``Level._element_stencil`` (box nodes x fastest, offset index
+o = sum_k (b_k - a_k + 1) 3^k of node b seen from node a), for ``Level.add_stencil``.
+
+Names as in ``assembly.py``: ``corner`` (ncell, 2^d) flat ghosted index of each corner of
+each owned cell, ``wq`` (nq,) Gauss weights times h^d, ``N`` (nq, 2^d) basis values and
+``dN`` (nq, 2^d, d) physical basis gradients at the Gauss points.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .quadrature import corners
+
+_OPTS = dict(cache=True, error_model="numpy")
+
+
+@njit(**_OPTS)
+def gradient_norm2(field, corner, dN):
+    """|grad f|^2 of a ghosted nodal scalar field at every Gauss point: (ncell, nq)."""
+    ncell, nc = corner.shape
+    nq, _, dim = dN.shape
+    out = np.empty((ncell, nq))
+    fc = np.empty(nc)
+    grad = np.empty(dim)
+    for e in range(ncell):
+        for c in range(nc):
+            fc[c] = field[corner[e, c]]
+        for q in range(nq):
+            for k in range(dim):
+                grad[k] = 0.0
+            for c in range(nc):
+                for k in range(dim):
+                    grad[k] += fc[c] * dN[q, c, k]
+            acc = 0.0
+            for k in range(dim):
+                acc += grad[k] * grad[k]
+            out[e, q] = acc
+    return out
+
+
+@njit(**_OPTS)
+def _weighted_stencil(mass_weight, stiff_weight, wnn, wgg, cell_row, corner_row, offset,
+                      stencil):
+    """Add sum_q m_eq wnn_qab + s_eq wgg_qab of every owned cell e into the stencil."""
+    ncell, nq = mass_weight.shape
+    nc = corner_row.shape[0]
+    for e in range(ncell):
+        base = cell_row[e]
+        for a in range(nc):
+            row = base + corner_row[a]
+            for b in range(nc):
+                acc = 0.0
+                for q in range(nq):
+                    acc += mass_weight[e, q] * wnn[q, a, b] + stiff_weight[e, q] * wgg[q, a, b]
+                stencil[row, offset[a, b]] += acc
+
+
+def weighted_stencil(mass_weight: np.ndarray, stiff_weight: np.ndarray, wq: np.ndarray,
+                     N: np.ndarray, dN: np.ndarray, cell_index: np.ndarray, lo: np.ndarray,
+                     shape: np.ndarray) -> np.ndarray:
+    """Stencil (prod(shape), 3^d) of M[m] + L[s] summed over the owned cells.
+
+    ``mass_weight`` m and ``stiff_weight`` s are (ncell, nq) values at the Gauss points;
+    ``cell_index`` (ncell, d) are the natural indices of the cells' lowest corners (x, y, z
+    order) and [lo, lo + shape) is the node box that holds all their corners.
+    """
+    ncell, dim = cell_index.shape
+    nq = wq.shape[0]
+    mass_weight = np.ascontiguousarray(np.broadcast_to(mass_weight, (ncell, nq)), dtype=float)
+    stiff_weight = np.ascontiguousarray(np.broadcast_to(stiff_weight, (ncell, nq)), dtype=float)
+    shape = np.asarray(shape, dtype=np.int64)
+    stride = np.cumprod(np.r_[1, shape[:-1]]).astype(np.int64)
+    cs = corners(dim)
+    cell_row = ((np.asarray(cell_index, dtype=np.int64) - lo) * stride).sum(axis=1)
+    corner_row = (cs * stride).sum(axis=1)
+    offset = ((cs[None, :, :] - cs[:, None, :] + 1) * 3 ** np.arange(dim)).sum(axis=2)
+    wnn = np.einsum("q,qa,qb->qab", wq, N, N)
+    wgg = np.einsum("q,qak,qbk->qab", wq, dN, dN)
+    stencil = np.zeros((int(np.prod(shape)), 3**dim))
+    _weighted_stencil(mass_weight, stiff_weight, wnn, wgg, np.ascontiguousarray(cell_row),
+                      np.ascontiguousarray(corner_row), np.ascontiguousarray(offset), stencil)
+    return stencil
