@@ -53,8 +53,7 @@ class BoxGather:
             new_hi = np.minimum(n - 1, hi + pad)
             new_shape = new_hi - new_lo + 1
         self.destroy()
-        nodes = self.level.box_nodes(new_lo, new_shape)
-        idx = self.level.petsc_index(nodes).astype(PETSc.IntType)
+        idx = self.level.box_index(new_lo, new_shape).ravel().astype(PETSc.IntType)
         iset = PETSc.IS().createGeneral(idx, comm=PETSc.COMM_SELF)
         self.local = PETSc.Vec().createSeq(max(len(idx), 0), comm=PETSc.COMM_SELF)
         template = self.level.da.getGlobalVec()

@@ -202,7 +202,7 @@ class LevelProblem:
                                      self.va[i], self.vb[i], lo, shape, d, lev.h, lev.n,
                                      scale, stencil, rhs)
             lev.add_stencil(A, lo, shape, stencil)
-            rows = lev.petsc_index(lev.box_nodes(lo, shape)).astype(PETSc.IntType)
+            rows = lev.box_index(lo, shape).ravel().astype(PETSc.IntType)
             b.setValues(rows, rhs, addv=PETSc.InsertMode.ADD_VALUES)
         A.assemble()
         b.assemble()

@@ -102,6 +102,31 @@ class Level:
             stride_rank *= self._procs[k]
         return self._rank_offset[rank] + local
 
+    def box_index(self, lo: np.ndarray, shape: np.ndarray) -> np.ndarray:
+        """PETSc global indices of the box [lo, lo + shape) as an array in C order
+        ((z,) y, x); nodes outside the grid get -1.  Vectorised per axis (O(box) work)."""
+        d = self.dim
+        ranks = np.zeros((1,) * d, dtype=np.int64)
+        local = np.zeros((1,) * d, dtype=np.int64)
+        stride = np.ones((1,) * d, dtype=np.int64)
+        valid = np.ones((1,) * d, dtype=bool)
+        rank_stride = 1
+        for k in range(d):
+            i = np.arange(lo[k], lo[k] + shape[k], dtype=np.int64)
+            ok = (i >= 0) & (i < self.n)
+            ic = np.clip(i, 0, self.n - 1)
+            b = self._bounds[k]
+            p = np.searchsorted(b, ic, side="right") - 1
+            view = [1] * d
+            view[d - 1 - k] = len(i)  # axis k is array axis d-1-k
+            local = local + ((ic - b[p]) * 1).reshape(view) * stride
+            stride = stride * (b[p + 1] - b[p]).reshape(view)
+            ranks = ranks + (p * rank_stride).reshape(view)
+            rank_stride *= self._procs[k]
+            valid = valid & ok.reshape(view)
+        index = self._rank_offset[ranks] + local
+        return np.where(valid, index, -1)
+
     def box_nodes(self, lo: np.ndarray, shape: np.ndarray) -> np.ndarray:
         """Natural indices (m, d) of the nodes of the box [lo, lo + shape), x fastest."""
         axes = [np.arange(lo[k], lo[k] + shape[k]) for k in range(self.dim)]
@@ -130,20 +155,22 @@ class Level:
         """
         lo = np.asarray(lo, dtype=np.int64)
         shape = np.asarray(shape, dtype=np.int64)
-        nodes = self.box_nodes(lo, shape)
-        rows = self.petsc_index(nodes)
-        offs = stencil_offsets(self.dim)
-        nbr = nodes[:, None, :] + offs[None, :, :]  # (m, 3^d, d)
-        valid = np.all((nbr >= 0) & (nbr < self.n), axis=2) & (stencil != 0.0)
-        cols = np.full(nbr.shape[:2], -1, dtype=np.int64)
-        cols[valid] = self.petsc_index(nbr[valid])
+        d = self.dim
+        ext = self.box_index(lo - 1, shape + 2)  # the box and its neighbours
+        inner = tuple(slice(1, 1 + shape[k]) for k in reversed(range(d)))
+        rows = ext[inner].ravel()
+        offs = stencil_offsets(d)
+        cols = np.empty((rows.size, offs.shape[0]), dtype=np.int64)
+        for o, off in enumerate(offs):
+            sl = tuple(slice(1 + off[k], 1 + off[k] + shape[k]) for k in reversed(range(d)))
+            cols[:, o] = ext[sl].ravel()
         m, ns = cols.shape
         indptr = np.arange(0, m * ns + 1, ns, dtype=PETSc.IntType)
-        vals = np.where(valid, stencil, 0.0)
+        vals = np.ascontiguousarray(stencil, dtype=float).ravel()
         for c in range(dof):
             r = rows * dof + c
             cc = np.where(cols >= 0, cols * dof + c, -1)
-            mat.setValuesIJV(indptr, cc.ravel().astype(PETSc.IntType), vals.ravel(),
+            mat.setValuesIJV(indptr, cc.ravel().astype(PETSc.IntType), vals,
                              addv=PETSc.InsertMode.ADD_VALUES, rowmap=r.astype(PETSc.IntType))
 
     def _element_stencil(self, element: np.ndarray) -> tuple:

@@ -1,0 +1,53 @@
+"""Grid levels: numbering, quadrature, mass and stiffness matrices, prolongation."""
+
+import numpy as np
+import pytest
+from petsc4py import PETSc
+
+from petscavg.grid import create_hierarchy
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim", [2, 3])
+def test_numbering_matches_petsc_ao(dim):
+    lev = create_hierarchy(PETSc.COMM_WORLD, dim, 3, 3)[0]
+    lo, shape = np.array([1] * dim), np.array([6] * dim)
+    ours = lev.box_index(lo, shape).ravel()
+    nodes = lev.box_nodes(lo, shape)
+    natural = (nodes * np.cumprod([1] + [lev.n] * (dim - 1))).sum(axis=1)
+    assert np.array_equal(lev.da.getAO().app2petsc(natural.astype(PETSc.IntType)), ours)
+    assert np.array_equal(lev.petsc_index(nodes), ours)
+    outside = lev.box_index(np.array([-1] * dim), np.array([2] * dim))
+    assert outside.ravel()[0] == -1 and outside.ravel()[-1] >= 0
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim", [2, 3])
+def test_mass_and_stiffness(dim):
+    lev = create_hierarchy(PETSc.COMM_WORLD, dim, 3, 3)[0]
+    one = lev.da.createGlobalVec()
+    one.set(1.0)
+    x = lev.da.createGlobalVec()
+    x.setArray(lev.node_coordinates()[:, 0])
+    m1, k1 = one.duplicate(), one.duplicate()
+    lev.mass().mult(one, m1)
+    lev.stiffness().mult(one, k1)
+    assert abs(m1.sum() - 1.0) < 1e-12  # |Omega| = 1
+    assert k1.norm() < 1e-12  # constants have no energy
+    kx = x.duplicate()
+    lev.stiffness().mult(x, kx)
+    assert abs(x.dot(kx) - 1.0) < 1e-12  # int |grad x|^2 = 1
+    assert abs(lev.wq.sum() * lev.num_cells - np.prod(lev.cell_shape) * lev.h**dim) < 1e-14
+
+
+@pytest.mark.mpi
+def test_prolongation_is_exact_for_affine_fields():
+    coarse, fine = create_hierarchy(PETSc.COMM_WORLD, 2, 3, 4)
+    interp, _ = coarse.da.createInterpolation(fine.da)
+    vc = coarse.da.createGlobalVec()
+    xc = coarse.node_coordinates()
+    vc.setArray(0.3 + 2 * xc[:, 0] - xc[:, 1])
+    vf = fine.da.createGlobalVec()
+    interp.mult(vc, vf)
+    xf = fine.node_coordinates()
+    assert np.allclose(vf.getArray(), 0.3 + 2 * xf[:, 0] - xf[:, 1], atol=1e-14)
