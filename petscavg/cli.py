@@ -130,12 +130,14 @@ def run(files: list[str], want_help: bool) -> int:
         averager = Averager(params, shapes, comm)
         summary = averager.run(write=True)
         summary["performance"] = performance(mpi, params)
-        summary["complete"] = True
-        output.write_summary(os.path.join(params.outdir, "summary.json"), summary, mpi)
-        if params.figures:
-            from . import figures
+        summary["complete"] = False  # until the pictures and surfaces are written too
+        path = os.path.join(params.outdir, "summary.json")
+        output.write_summary(path, summary, mpi)
+        from .postprocess import postprocess
 
-            figures.write_figures(params.outdir, mpi)
+        postprocess(params.outdir, mpi, figures=params.figures)
+        summary["complete"] = True
+        output.write_summary(path, summary, mpi)
         log.info(f"done in {time.perf_counter() - t0:.1f} s: {params.outdir}")
         return 0
     except UserError as exc:

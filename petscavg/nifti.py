@@ -1,0 +1,146 @@
+"""The result on the inputs' own rasters: ``input_frame_<i>.h5`` and NIfTI volumes.
+
+The fields of a run live on the nodes of Omega = [0, 1]^d, in the average's frame.  Input i's
+frame (``frame_matrix_i``, ``frame_offset_i``: y = offset + matrix @ x) maps Omega to input i's
+physical coordinates, undoing its rigid pre-alignment, and its raster (``input_shape_i``,
+``input_affine_i``, recorded by :mod:`petscavg.readers` for images, arrays and NIfTI) maps
+voxel indices to the same coordinates.  A field is resampled onto the raster by following,
+for every voxel, index -> physical point -> Omega, and interpolating linearly there
+(``scipy.ndimage.affine_transform``: the composite map is affine, so no coordinate arrays are
+built).  Outside Omega the masks are 0 and V is 1 (the phase field's value away from edges).
+
+This places the *average* at input i's position and orientation; it does not deform it back
+onto input i (the deformations Phi_i are in ``displacement_i``).
+
+* ``input_frame_<i>.h5`` (every run, every input with a raster): ``V``, ``average_mask``,
+  ``deformed_mask_<i>`` and ``mask_<i>`` (the input's own mask, a check of the placement) in
+  the raster's C order ``input_shape_i``, float32; attributes ``affine`` (index (x, y[, z]) ->
+  physical), ``units``, ``source``.
+* 3D runs whose input 0 is NIfTI: ``average_mask.nii.gz`` (uint8, average_mask > 1/2),
+  ``average_mask_prob.nii.gz`` (float32 average_mask in [0, 1]) and ``deformed_mask_<i>.nii.gz``
+  (uint8, chi_i o Phi_i^-1 > 1/2) for every i, *all on input 0's voxel grid* with its affine:
+  the deformed masks live in the average's frame, so they are shown in the same place as the
+  average.  The grid is input 0's grid in nibabel's closest canonical (RAS+) orientation, the
+  one the reader used: the same voxels as the file, axes possibly permuted or flipped, and
+  the same world coordinates.
+
+Not collective: called on rank 0 by :func:`petscavg.postprocess.postprocess`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from typing import Optional
+
+import numpy as np
+from scipy import ndimage
+
+from .postprocess import Result
+from .shapes import Frame
+
+log = logging.getLogger(__name__)
+
+NIFTI_SUFFIXES = (".nii", ".nii.gz")
+
+
+def is_nifti_source(source: str) -> bool:
+    return source.lower().endswith(NIFTI_SUFFIXES)
+
+
+def omega_to_raster(field: np.ndarray, h: float, frame: Frame, shape: tuple,
+                    affine: np.ndarray, cval: float = 0.0) -> np.ndarray:
+    """A node field on Omega (C order, spacing h) sampled on a raster; float32, C order ``shape``.
+
+    Voxel index n (x, y[, z] order) sits at ``affine @ (n, 1)`` in the physical coordinates of
+    ``frame``, i.e. at Omega point w = matrix^-1 (affine @ (n, 1) - offset).  Linear
+    interpolation; ``cval`` outside Omega.
+    """
+    d = field.ndim
+    reverse = np.eye(d)[::-1]  # (x, y, z) <-> C order (z, y, x)
+    inverse = np.linalg.inv(frame.matrix)
+    affine = np.asarray(affine, dtype=float)
+    linear = inverse @ affine[:d, :d] / h
+    shift = inverse @ (affine[:d, d] - frame.offset) / h
+    return ndimage.affine_transform(np.asarray(field, dtype=float), reverse @ linear @ reverse,
+                                    reverse @ shift, output_shape=tuple(int(s) for s in shape),
+                                    output=np.float32, order=1, mode="constant", cval=cval,
+                                    prefilter=False)
+
+
+def _partial(path: str) -> str:
+    """A temporary name beside ``path`` with the same suffix (libraries pick formats by it)."""
+    folder, name = os.path.split(path)
+    return os.path.join(folder, ".partial-" + name)
+
+
+def write_input_frames(result: Result) -> list[str]:
+    """``input_frame_<i>.h5`` for every input that has its own raster; returns the paths."""
+    import h5py
+
+    written = []
+    for i in range(result.n_shapes):
+        shape, affine = result.input_shapes[i], result.input_affines[i]
+        if shape is None or affine is None:
+            continue
+        frame = result.frames[i]
+        path = os.path.join(result.outdir, f"input_frame_{i}.h5")
+        fields = {"V": 1.0, "average_mask": 0.0, f"deformed_mask_{i}": 0.0, f"mask_{i}": 0.0}
+        with h5py.File(_partial(path), "w") as f:
+            for name, cval in fields.items():
+                values = omega_to_raster(result[name], result.h, frame, shape, affine, cval)
+                f.create_dataset(name, data=values, compression="gzip", compression_opts=4,
+                                 chunks=True)
+            f.attrs["affine"] = affine
+            f.attrs["units"] = frame.units
+            f.attrs["source"] = result.sources[i]
+            f.attrs["dimension"] = result.dim
+            f.attrs["description"] = (
+                f"fields of {os.path.basename(result.path)} on input {i}'s own raster: voxel "
+                "index (x, y[, z]) sits at affine @ (index, 1); the average is placed by frame "
+                f"{i} (input {i}'s position and orientation), not deformed back")
+        os.replace(_partial(path), path)
+        written.append(path)
+    return written
+
+
+def write_nifti(result: Result) -> list[str]:
+    """The average and the deformed masks as NIfTI on input 0's voxel grid; returns the paths."""
+    import nibabel as nib
+
+    shape, affine = result.input_shapes[0], result.input_affines[0]
+    if result.dim != 3 or shape is None or affine is None:
+        return []
+    frame = result.frames[0]
+    unit = frame.units if frame.units in ("mm", "meter", "micron") else "unknown"
+
+    def save(values: np.ndarray, name: str, dtype) -> str:
+        # nibabel's arrays are indexed (i, j, k): the transpose of our C order (k, j, i)
+        img = nib.Nifti1Image(np.asarray(values, dtype=dtype).T, affine)
+        img.header.set_xyzt_units(unit)
+        img.set_qform(affine, code=1)
+        img.set_sform(affine, code=1)
+        path = os.path.join(result.outdir, name)
+        nib.save(img, _partial(path))
+        os.replace(_partial(path), path)
+        return path
+
+    written = []
+    prob = omega_to_raster(result["average_mask"], result.h, frame, shape, affine)
+    written.append(save(np.clip(prob, 0.0, 1.0), "average_mask_prob.nii.gz", np.float32))
+    written.append(save(prob > 0.5, "average_mask.nii.gz", np.uint8))
+    for i in range(result.n_shapes):
+        deformed = omega_to_raster(result[f"deformed_mask_{i}"], result.h, frame, shape, affine)
+        written.append(save(deformed > 0.5, f"deformed_mask_{i}.nii.gz", np.uint8))
+    return written
+
+
+def physical_centroid(mask: np.ndarray, affine: np.ndarray) -> Optional[np.ndarray]:
+    """Centroid, in physical coordinates, of a mask indexed like nibabel's arrays (i, j, k)."""
+    idx = np.argwhere(np.asarray(mask) > 0.5)
+    if idx.size == 0:
+        return None
+    mean = idx.mean(axis=0)
+    affine = np.asarray(affine, dtype=float)
+    d = mask.ndim
+    return affine[:d, :d] @ mean + affine[:d, d]

@@ -1,0 +1,377 @@
+"""Post-processing: figures, surfaces, NIfTI volumes and fields on the inputs' rasters.
+
+Small runs of the command-line program on inputs written here (two PNG images; one object
+in two NIfTI files with different, non-trivial affines), then the products are checked
+against what the inputs say; plus serial unit tests on synthetic fields.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from problems import run_cli
+
+from petscavg import nifti, surfaces
+from petscavg.figures import isometry_range
+from petscavg.postprocess import PostprocessError, postprocess, run_on_root
+from petscavg.shapes import Frame
+
+FIGURES = ["inputs.png", "average.png", "deformations.png", "energy.png"]
+SMALL_2D = ["-level", "5", "-coarse_level", "4", "-max_it", "5"]
+SMALL_3D = ["-level", "5", "-coarse_level", "4", "-max_it", "3"]
+
+
+def run_postprocess(args, ranks: int = 1, timeout: float = 300):
+    """``python -m petscavg.postprocess`` as a user runs it (under mpirun for ranks > 1)."""
+    env = dict(os.environ)
+    env.update(OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
+               OMPI_MCA_rmaps_base_oversubscribe="1", H5PY_ALWAYS_USE_MPI="1")
+    for key in list(env):  # a test under mpirun must not hand its MPI job to the child
+        if key.startswith(("OMPI_COMM_WORLD", "PMIX_", "OMPI_MCA_ess", "OMPI_MCA_orte",
+                           "OMPI_MCA_pmix")):
+            del env[key]
+    cmd = [sys.executable, "-m", "petscavg.postprocess", *args]
+    if ranks > 1:
+        cmd = ["mpirun", "-n", str(ranks), *cmd]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def assert_picture(path):
+    """A PNG that is a picture: not one colour, and with a good share of non-white pixels."""
+    from matplotlib import image
+
+    assert os.path.exists(path), path
+    rgb = image.imread(path)[..., :3]
+    assert rgb.shape[0] > 200 and rgb.shape[1] > 200, (path, rgb.shape)
+    assert float(rgb.std()) > 0.05, f"{path}: nearly uniform"
+    inked = np.mean(np.any(rgb < 0.9, axis=-1))
+    assert inked > 0.05, f"{path}: {inked:.1%} of the pixels are not white"
+
+
+def image_masks():
+    """Two binary images (90 x 120): a blob with a bump at the top right, a tilted ellipse."""
+    r, c = np.mgrid[0:90, 0:120]
+    blob = ((c - 50) / 35.0) ** 2 + ((r - 40) / 18.0) ** 2 < 1
+    blob |= ((c - 78) / 10.0) ** 2 + ((r - 28) / 10.0) ** 2 < 1
+    t = np.radians(25)
+    u = np.cos(t) * (c - 62) + np.sin(t) * (r - 48)
+    v = -np.sin(t) * (c - 62) + np.cos(t) * (r - 48)
+    return [blob, (u / 30.0) ** 2 + (v / 20.0) ** 2 < 1]
+
+
+@pytest.fixture(scope="module")
+def image_run(tmp_path_factory):
+    """A 2D run on two PNG images, with the figures, then ``python -m petscavg.postprocess``."""
+    from PIL import Image
+
+    folder = tmp_path_factory.mktemp("images")
+    paths = []
+    for i, mask in enumerate(image_masks()):
+        paths.append(str(folder / f"blob{i}.png"))
+        Image.fromarray((mask * 255).astype(np.uint8)).save(paths[-1])
+    out = folder / "out"
+    result = run_cli([*paths, *SMALL_2D, "-outdir", str(out)], timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    again = run_postprocess([str(out)])
+    assert again.returncode == 0, again.stdout + again.stderr
+    return out, again
+
+
+def nifti_inside(p):
+    """An ellipsoid with a ball on one side, in world coordinates (mm)."""
+    q = p - np.array([10.0, -5.0, 20.0])
+    ellipsoid = (q[..., 0] / 14) ** 2 + (q[..., 1] / 9) ** 2 + (q[..., 2] / 7) ** 2 < 1
+    ball = np.sum((q - [9.0, 5.0, 3.0]) ** 2, axis=-1) < 36.0
+    return ellipsoid | ball
+
+
+def nifti_affines():
+    """Input 0: rotated 20 degrees about z, x flipped, anisotropic voxels; input 1: 1 mm."""
+    t = np.radians(20)
+    rotation = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1]])
+    out = []
+    for linear, shape in ((rotation @ np.diag([-1.1, 0.9, 1.4]), (40, 44, 30)),
+                          (np.eye(3), (44, 36, 36))):
+        affine = np.eye(4)
+        affine[:3, :3] = linear
+        affine[:3, 3] = np.array([12.0, -3.0, 21.0]) - linear @ ((np.array(shape) - 1) / 2)
+        out.append((affine, shape))
+    return out
+
+
+@pytest.fixture(scope="module")
+def nifti_run(tmp_path_factory):
+    """A 3D run on the same object in two NIfTI files, post-processed in this process."""
+    import nibabel as nib
+
+    folder = tmp_path_factory.mktemp("nifti")
+    paths = []
+    for i, (affine, shape) in enumerate(nifti_affines()):
+        index = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), axis=-1)
+        world = index @ affine[:3, :3].T + affine[:3, 3]
+        img = nib.Nifti1Image(nifti_inside(world).astype(np.uint8), affine)
+        img.header.set_xyzt_units("mm")
+        paths.append(str(folder / f"object{i}.nii.gz"))
+        nib.save(img, paths[-1])
+    out = folder / "out"
+    result = run_cli([*paths, *SMALL_3D, "-figures", "0", "-outdir", str(out)], timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    written = postprocess(str(out), PETSc.COMM_WORLD)
+    return out, paths, written
+
+
+# ---------------------------------------------------------------------------------------------
+# 2D
+
+
+def test_figures_2d(image_run):
+    out, again = image_run
+    for name in FIGURES:
+        assert_picture(str(out / name))
+        assert f"wrote {out / name}" in again.stdout
+
+
+def test_input_frame_2d_matches_the_images(image_run):
+    out, _ = image_run
+    for i, mask in enumerate(image_masks()):
+        with h5py.File(out / f"input_frame_{i}.h5", "r") as f:
+            assert f.attrs["units"] == "pixel"
+            assert np.allclose(f.attrs["affine"], np.eye(3))
+            own = f[f"mask_{i}"][()]
+            V = f["V"][()]
+            average = f["average_mask"][()]
+            deformed = f[f"deformed_mask_{i}"][()]
+        assert own.shape == mask.shape == V.shape == average.shape == deformed.shape
+        # the placement back onto the image: the input's own mask is the image, up to the
+        # resolution of the 33^2 grid (about 3 pixels per node)
+        iou = np.sum((own > 0.5) & mask) / np.sum((own > 0.5) | mask)
+        assert iou > 0.9, iou
+        assert 0.0 <= V.min() and V.max() <= 1.0 + 1e-6
+        assert 0.3 * mask.sum() < np.sum(average > 0.5) < 3.0 * mask.sum()
+
+
+def test_postprocess_two_ranks(image_run):
+    out, _ = image_run
+    result = run_postprocess([str(out), "--det-range", "0.9,1.1"], ranks=2)
+    assert result.returncode == 0, result.stdout + result.stderr
+    for name in FIGURES:
+        assert_picture(str(out / name))
+
+
+def test_failure_on_rank_0_ends_every_rank(tmp_path):
+    (tmp_path / "average.h5").write_bytes(b"not an HDF5 file")
+    result = run_postprocess([str(tmp_path)], ranks=2, timeout=120)
+    assert result.returncode != 0
+    assert "PostprocessError" in result.stderr  # rank 1 was told, instead of waiting
+
+
+@pytest.mark.mpi
+def test_run_on_root_raises_on_every_rank():
+    comm = MPI.COMM_WORLD
+
+    def fails():
+        raise ValueError("broken on rank 0")
+
+    with pytest.raises((ValueError, PostprocessError), match="broken on rank 0"):
+        run_on_root(comm, fails)
+    assert run_on_root(comm, lambda: 42) == (42 if comm.rank == 0 else None)
+
+
+# ---------------------------------------------------------------------------------------------
+# 3D
+
+
+def test_figures_3d(nifti_run):
+    out, _, written = nifti_run
+    for name in FIGURES + ["surfaces.png"]:
+        assert_picture(str(out / name))
+        assert str(out / name) in written
+
+
+def test_average_surface_closed_with_the_mask_volume(nifti_run):
+    import meshio
+
+    out, _, _ = nifti_run
+    with open(out / "surfaces.json") as f:
+        summary = json.load(f)
+    assert summary["units"] == "mm"
+    volumes = []
+    for ext in ("stl", "ply", "vtu"):
+        mesh = meshio.read(out / f"average_surface.{ext}")
+        triangles = mesh.cells_dict["triangle"]
+        counts = surfaces.edge_counts(triangles)
+        assert np.all(counts == 2), f"{ext}: {np.sum(counts != 2)} edges not shared by two"
+        volumes.append(surfaces.enclosed_volume(mesh.points, triangles))
+    assert np.allclose(volumes, volumes[0], rtol=1e-5)
+    # outward normals, and the volume of the mask's nodes above 1/2 (all in mm^3)
+    assert volumes[0] > 0
+    assert volumes[0] == pytest.approx(summary["average"]["average_mask_above_half"], rel=0.1)
+    assert volumes[0] == pytest.approx(summary["average"]["average_mask_integral"], rel=0.15)
+    # and about the object's own volume (both inputs hold the same object)
+    step = 0.5  # mm, on a box around the object
+    axes = [np.arange(lo, hi, step) + step / 2 for lo, hi in ((-6, 27), (-16, 7), (11, 31))]
+    world = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    assert volumes[0] == pytest.approx(np.sum(nifti_inside(world)) * step**3, rel=0.1)
+
+
+def test_input_surfaces_near_the_average_for_identical_inputs(nifti_run):
+    import meshio
+
+    out, _, _ = nifti_run
+    with h5py.File(out / "average.h5", "r") as f:
+        node = float(f.attrs["spacing"][0]) * float(np.linalg.det(f.attrs["frame_matrix_0"])
+                                                    ** (1 / 3))
+    for i in range(2):
+        mesh = meshio.read(out / f"input_{i}_surface.vtu")
+        assert np.all(surfaces.edge_counts(mesh.cells_dict["triangle"]) == 2)
+        distance = mesh.point_data["distance"]
+        assert distance.shape == (mesh.points.shape[0],)
+        assert np.all(np.isfinite(distance))
+        # the same object: its image lies on the average surface, to a fraction of a node
+        assert np.mean(np.abs(distance)) < 0.2 * node, (np.mean(np.abs(distance)), node)
+        assert np.max(np.abs(distance)) < 1.0 * node
+
+
+def test_nifti_round_trip_keeps_the_physical_centroid(nifti_run):
+    import nibabel as nib
+
+    out, paths, _ = nifti_run
+    source = nib.load(paths[0])
+    canonical = nib.as_closest_canonical(source)
+    expected = nifti.physical_centroid(np.asanyarray(source.dataobj), source.affine)
+    for name in ("average_mask", "deformed_mask_0", "deformed_mask_1"):
+        img = nib.load(out / f"{name}.nii.gz")
+        data = np.asanyarray(img.dataobj)
+        assert data.dtype == np.uint8 and set(np.unique(data)) <= {0, 1}
+        assert data.shape == canonical.shape
+        assert np.allclose(img.affine, canonical.affine)
+        assert img.header.get_xyzt_units()[0] == "mm"
+        centroid = nifti.physical_centroid(data, img.affine)
+        # 2.2 mm per node of the 33^3 grid: the centroid agrees to a small part of it
+        assert np.linalg.norm(centroid - expected) < 0.3, (name, centroid, expected)
+        assert 0.9 < data.sum() / np.sum(np.asanyarray(source.dataobj) > 0) < 1.1
+    prob = nib.load(out / "average_mask_prob.nii.gz")
+    values = np.asanyarray(prob.dataobj)
+    assert values.dtype == np.float32 and 0.0 <= values.min() and values.max() <= 1.0
+
+
+def test_input_frames_3d(nifti_run):
+    import nibabel as nib
+
+    out, paths, _ = nifti_run
+    for i, path in enumerate(paths):
+        canonical = nib.as_closest_canonical(nib.load(path))
+        with h5py.File(out / f"input_frame_{i}.h5", "r") as f:
+            own = f[f"mask_{i}"][()]
+            assert np.allclose(f.attrs["affine"], canonical.affine)
+        original = np.asanyarray(canonical.dataobj).T > 0  # to C order (k, j, i)
+        assert own.shape == original.shape
+        iou = np.sum((own > 0.5) & original) / np.sum((own > 0.5) | original)
+        assert iou > 0.85, (i, iou)
+
+
+# ---------------------------------------------------------------------------------------------
+# Units on synthetic fields
+
+
+def ball_field(n: int, radius: float, centre=(0.5, 0.5, 0.5)) -> np.ndarray:
+    """A smooth indicator of a ball on the n^3 nodes of Omega, C order, 1/2 on the sphere."""
+    x = np.linspace(0.0, 1.0, n)
+    z, y, xx = np.meshgrid(x, x, x, indexing="ij")
+    r = np.sqrt((xx - centre[0]) ** 2 + (y - centre[1]) ** 2 + (z - centre[2]) ** 2)
+    return 0.5 - 0.5 * np.tanh((r - radius) / (1.5 / (n - 1)))
+
+
+def test_marching_surface_of_a_ball_and_its_signed_distance():
+    n, radius = 49, 0.3
+    h = 1.0 / (n - 1)
+    field = ball_field(n, radius, centre=(0.48, 0.5, 0.53))
+    points, faces = surfaces.marching_surface(field, h)
+    assert np.all(surfaces.edge_counts(faces) == 2)
+    assert surfaces.enclosed_volume(points, faces) == pytest.approx(4 / 3 * np.pi * radius**3,
+                                                                   rel=0.02)
+    centre = np.array([0.48, 0.5, 0.53])
+    assert np.allclose(np.linalg.norm(points - centre, axis=1), radius, atol=0.1 * h)
+    rng = np.random.default_rng(3)
+    direction = rng.normal(size=(400, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    depth = rng.uniform(-0.2, 0.15, size=400)
+    queries = centre + (radius + depth)[:, None] * direction
+    distance = surfaces.signed_distance(queries, points, faces, field, h)
+    assert np.allclose(distance, depth, atol=0.1 * h)
+
+
+def test_marching_surface_touching_the_boundary_is_closed():
+    n = 17
+    field = np.zeros((n, n, n))
+    field[:, 4:12, 5:10] = 1.0  # a bar through the whole z range
+    points, faces = surfaces.marching_surface(field, 1.0 / (n - 1))
+    assert np.all(surfaces.edge_counts(faces) == 2)
+    assert surfaces.marching_surface(np.zeros((n, n, n)), 1.0 / (n - 1)) is None
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_omega_to_raster_is_exact_for_linear_fields(dim):
+    n = 33
+    h = 1.0 / (n - 1)
+    x = np.linspace(0.0, 1.0, n)
+    grids = np.meshgrid(*([x] * dim), indexing="ij")  # x, y, z order
+    slope = np.array([0.3, -0.2, 0.5][:dim])
+    field = (0.1 + sum(s * g for s, g in zip(slope, grids))).T  # to C order
+    t = np.radians(30)
+    rotation = np.eye(dim)
+    rotation[:2, :2] = [[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]]
+    frame = Frame(40.0 * rotation, np.arange(1.0, dim + 1.0), "mm")
+    affine = np.eye(dim + 1)
+    affine[:dim, :dim] = np.diag([1.5, -0.8, 1.2][:dim])
+    affine[:dim, dim] = frame.offset + frame.matrix @ np.full(dim, 0.5)  # the centre of Omega
+    shape = (7, 9, 11)[:dim]
+    values = nifti.omega_to_raster(field, h, frame, shape, affine, cval=-1.0)
+    index = np.stack(np.meshgrid(*[np.arange(s) for s in shape[::-1]], indexing="ij"), -1)
+    world = index @ affine[:dim, :dim].T + affine[:dim, dim]
+    omega = np.linalg.solve(frame.matrix, (world - frame.offset).reshape(-1, dim).T).T
+    expected = (0.1 + omega @ slope).reshape(index.shape[:-1]).T
+    assert values.shape == shape and values.dtype == np.float32
+    assert np.allclose(values, expected, atol=1e-5)
+
+
+def test_isometry_range():
+    values = [np.array([0.95, 1.0, 1.02, 1.04] * 50), np.array([np.nan, np.inf, 1.0])]
+    lo, hi = isometry_range(values, 1.0)
+    assert lo < 0.96 and hi > 1.04 and lo + hi == pytest.approx(2.0)
+    assert isometry_range(values, np.sqrt(2), (0.97, 1.03)) == pytest.approx(
+        (0.97 * np.sqrt(2), 1.03 * np.sqrt(2)))
+    lo, hi = isometry_range([np.ones(10)], 1.0)  # a constant field still has a range
+    assert lo < 1.0 < hi
+
+
+def test_readers_record_the_input_raster(tmp_path):
+    import nibabel as nib
+    from PIL import Image
+
+    from petscavg.readers import read_shapes
+
+    image = image_masks()[0]
+    Image.fromarray((image * 255).astype(np.uint8)).save(tmp_path / "blob.png")
+    volume = np.zeros((12, 10, 8), dtype=np.uint8)  # C order (z, y, x)
+    volume[3:9, 2:7, 2:6] = 1
+    np.save(tmp_path / "box.npy", volume)
+    affine = np.diag([-2.0, 1.5, 3.0, 1.0])
+    affine[:3, 3] = [5.0, -4.0, 2.0]
+    nib.save(nib.Nifti1Image(volume.T.copy(), affine), tmp_path / "box.nii.gz")  # (i, j, k)
+    png, = read_shapes([str(tmp_path / "blob.png")], resolution=17)
+    assert png.input_shape == image.shape and np.array_equal(png.input_affine, np.eye(3))
+    npy, = read_shapes([str(tmp_path / "box.npy")], resolution=17)
+    assert npy.input_shape == volume.shape and np.array_equal(npy.input_affine, np.eye(4))
+    nii, = read_shapes([str(tmp_path / "box.nii.gz")], resolution=17)
+    canonical = nib.as_closest_canonical(nib.load(tmp_path / "box.nii.gz"))
+    assert nii.input_shape == canonical.shape[::-1]
+    assert np.allclose(nii.input_affine, canonical.affine)
+    assert np.all(np.diag(nii.input_affine)[:3] > 0)  # RAS+: the flipped x axis is undone
