@@ -23,17 +23,23 @@ def _default_option(name: str, value: str) -> None:
 
 
 class RieszMap:
-    """R = M + sigma^2/2 K per component and its inverse by KSP + PCMG.  Collective."""
+    """R = M + sigma^2/2 K per component and its inverse by KSP + PCMG.  Collective.
+
+    R is block diagonal (the same scalar operator on every component), so it is stored and
+    solved as the scalar operator on the phase-field DMDA, applied component by component:
+    d times fewer nonzeros than the coupled dof-d operator and d times less work per V-cycle.
+    """
 
     prefix = "riesz_"
 
     def __init__(self, level: Level, sigma: float, coarsest: int = 2):
         self.level = level
-        self.matrix = level.vector_operator(1.0, 0.5 * sigma**2)
+        self.scalar = level.mass().copy()
+        self.scalar.axpy(0.5 * sigma**2, level.stiffness())
         ksp = PETSc.KSP().create(comm=level.comm)
         ksp.setOptionsPrefix(self.prefix)
-        ksp.setOperators(self.matrix)
-        ksp.setDM(level.dav)
+        ksp.setOperators(self.scalar)
+        ksp.setDM(level.da)
         compat.set_dm_inactive(ksp)
         ksp.setType("preonly")
         pc = ksp.getPC()
@@ -49,23 +55,50 @@ class RieszMap:
         _default_option(self.prefix + "mg_levels_pc_type", "jacobi")
         ksp.setFromOptions()
         self.ksp = ksp
+        self._in = level.da.createGlobalVec()
+        self._out = level.da.createGlobalVec()
+        # the dof-d operator as a matrix (for TAO's initial Hessian), applied per component
+        n_local = self._in.getLocalSize() * level.dim
+        self.matrix = PETSc.Mat().createPython(((n_local, None), (n_local, None)),
+                                               _ComponentwiseOperator(self), comm=level.comm)
+        self.matrix.setUp()
 
     def apply(self, dual: PETSc.Vec, primal: PETSc.Vec) -> None:
         """primal = R^-1 dual."""
-        self.ksp.solve(dual, primal)
-        check_ksp(self.ksp, "H1 Riesz map (-riesz_)")
+        for k in range(self.level.dim):
+            dual.strideGather(k, self._in)
+            self.ksp.solve(self._in, self._out)
+            check_ksp(self.ksp, "H1 Riesz map (-riesz_)")
+            self._out.strideScatter(k, primal, addv=PETSc.InsertMode.INSERT_VALUES)
+
+    def mult(self, x: PETSc.Vec, y: PETSc.Vec) -> None:
+        """y = R x."""
+        for k in range(self.level.dim):
+            x.strideGather(k, self._in)
+            self.scalar.mult(self._in, self._out)
+            self._out.strideScatter(k, y, addv=PETSc.InsertMode.INSERT_VALUES)
 
     def inner(self, a: PETSc.Vec, b: PETSc.Vec) -> float:
         """(a, b)_sigma for displacements a, b."""
         rb = b.duplicate()
-        self.matrix.mult(b, rb)
+        self.mult(b, rb)
         value = a.dot(rb)
         rb.destroy()
         return float(value)
 
     def destroy(self) -> None:
-        self.ksp.destroy()
-        self.matrix.destroy()
+        for obj in (self.ksp, self.matrix, self.scalar, self._in, self._out):
+            obj.destroy()
+
+
+class _ComponentwiseOperator:
+    """MATPYTHON context: R on dof-d vectors."""
+
+    def __init__(self, riesz: RieszMap):
+        self.riesz = riesz
+
+    def mult(self, mat, x, y) -> None:
+        self.riesz.mult(x, y)
 
 
 class RieszPC:
