@@ -13,7 +13,6 @@ import sys
 import time
 import traceback
 
-from mpi4py import MPI
 from petsc4py import PETSc
 
 from .errors import ConvergenceError, UserError

@@ -20,19 +20,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
 from petsc4py import PETSc
 
 from . import compat
 from .energy import LevelProblem
 from .errors import ConvergenceError
+from .options import default_option
 from .riesz import RieszMap, RieszPC
-
-
-def _default_option(name: str, value: str) -> None:
-    opts = PETSc.Options()
-    if not opts.hasName(name):
-        opts.setValue(name, value)
 
 
 @dataclass
@@ -70,7 +64,7 @@ class DeformationSolver:
         self.method = method
         self.steps = steps
         self.first_value: float | None = None  # shape energy where the last descent started
-        _default_option(self.prefix + "tao_ls_type", "armijo")
+        default_option(self.prefix + "tao_ls_type", "armijo")
         tao = PETSc.TAO().create(comm=lev.comm)
         tao.setOptionsPrefix(self.prefix)
         tao.setType("lmvm")
@@ -157,11 +151,11 @@ class DeformationSolver:
         self.first_value = energy
         its, reason = 0, "DIVERGED_MAXITS"
 
-        def armijo(t: float) -> tuple[bool, float]:
+        def armijo(t: float) -> bool:
             u.copy(trial)
             trial.axpy(-t, direction)
             value = self._energy(i, trial)
-            return math.isfinite(value) and energy - value >= 0.25 * t * slope, value
+            return math.isfinite(value) and energy - value >= 0.25 * t * slope
 
         for _ in range(self.steps):
             self.riesz.apply(self.gradient, direction)
@@ -169,21 +163,18 @@ class DeformationSolver:
             if not slope > 0:
                 reason = "CONVERGED_GRADIENT"
                 break
-            ok, value = armijo(tau)
+            ok = armijo(tau)
             halvings = 0
             while not ok and halvings < 40:
                 tau *= 0.5
                 halvings += 1
-                ok, value = armijo(tau)
+                ok = armijo(tau)
             if not ok:
                 reason = "DIVERGED_LS_FAILURE"
                 break
             if halvings == 0:
-                while True:
-                    ok2, value2 = armijo(2.0 * tau)
-                    if not ok2:
-                        break
-                    tau, value = 2.0 * tau, value2
+                while armijo(2.0 * tau):
+                    tau *= 2.0
             u.axpy(-tau, direction)
             energy = self._energy(i, u, self.gradient)
             its += 1

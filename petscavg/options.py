@@ -175,6 +175,13 @@ class Parameters:
             raise UserError("no input shapes (-shapes or files on the command line)")
 
 
+def default_option(name: str, value: str) -> None:
+    """Set a solver option unless the user gave it (the command line always wins)."""
+    opts = PETSc.Options()
+    if not opts.hasName(name):
+        opts.setValue(name, value)
+
+
 def _get(opts: PETSc.Options, name: str, kind, default):
     if not opts.hasName(name):
         return default

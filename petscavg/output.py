@@ -24,7 +24,6 @@ os.environ.setdefault("H5PY_ALWAYS_USE_MPI", "1")  # Debian's h5py: load the MPI
 
 import h5py  # noqa: E402
 import numpy as np  # noqa: E402
-from mpi4py import MPI  # noqa: E402
 from petsc4py import PETSc  # noqa: E402
 
 from .grid import Level  # noqa: E402

@@ -9,7 +9,6 @@ Ambrosio-Tortorelli segmentation (4.1) of its grey image on the level.
 
 from __future__ import annotations
 
-from petsc4py import PETSc
 
 from .grid import Level
 from .kernels.phasefield import edge_phase_field, smoothed_mask

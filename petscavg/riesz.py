@@ -13,13 +13,8 @@ from petsc4py import PETSc
 
 from . import compat
 from .grid import Level
+from .options import default_option
 from .vstep import check_ksp
-
-
-def _default_option(name: str, value: str) -> None:
-    opts = PETSc.Options()
-    if not opts.hasName(name):
-        opts.setValue(name, value)
 
 
 class RieszMap:
@@ -46,13 +41,13 @@ class RieszMap:
         pc.setType("mg")
         pc.setMGLevels(max(1, level.level - coarsest + 1))
         # Galerkin coarse operators have no petsc4py setter: give them as a default option
-        _default_option(self.prefix + "pc_mg_galerkin", "both")
+        default_option(self.prefix + "pc_mg_galerkin", "both")
         # smoothers that do not depend on the partition (parallel SOR is block-local, and
         # Chebyshev estimates eigenvalues from a random right-hand side), so that the descent
         # directions are the same on any number of ranks: damped Jacobi
-        _default_option(self.prefix + "mg_levels_ksp_type", "richardson")
-        _default_option(self.prefix + "mg_levels_ksp_richardson_scale", "0.6")
-        _default_option(self.prefix + "mg_levels_pc_type", "jacobi")
+        default_option(self.prefix + "mg_levels_ksp_type", "richardson")
+        default_option(self.prefix + "mg_levels_ksp_richardson_scale", "0.6")
+        default_option(self.prefix + "mg_levels_pc_type", "jacobi")
         ksp.setFromOptions()
         self.ksp = ksp
         self._in = level.da.createGlobalVec()

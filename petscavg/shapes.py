@@ -95,7 +95,6 @@ class MaskShape:
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         """Signed distance (negative inside) at ``points`` of shape (m, d), Omega units."""
         sdf = self._signed_distance_raster()
-        d = self.dim
         idx = (np.asarray(points, dtype=float) - self.origin) / self.spacing  # (m, d) x, y, z
         shape_xyz = np.array(self.mask.shape[::-1])
         clamped = np.clip(idx, 0, shape_xyz - 1)

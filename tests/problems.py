@@ -83,8 +83,9 @@ def bend_angle(h5_path: str, spec: str = "bar:180", shape: int = 0) -> float:
     return float(np.degrees(np.arccos(cosine)))
 
 
-def run_cli(args, ranks: int = 1, timeout: float = 600, cwd=None):
-    """Run ``python -m petscavg`` as a user does (under mpirun for ranks > 1)."""
+def run_cli(args, ranks: int = 1, timeout: float = 600, cwd=None, module: str = "petscavg"):
+    """Run ``python -m petscavg`` (or another module) as a user does (under mpirun for
+    ranks > 1)."""
     import os
     import subprocess
     import sys
@@ -97,7 +98,7 @@ def run_cli(args, ranks: int = 1, timeout: float = 600, cwd=None):
         if key.startswith(("OMPI_COMM_WORLD", "PMIX_", "OMPI_MCA_ess", "OMPI_MCA_orte",
                            "OMPI_MCA_pmix")):
             del env[key]
-    cmd = [sys.executable, "-m", "petscavg", *args]
+    cmd = [sys.executable, "-m", module, *args]
     if ranks > 1:
         cmd = ["mpirun", "-n", str(ranks), *cmd]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env,

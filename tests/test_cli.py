@@ -1,7 +1,6 @@
 """The command-line program, run as a user runs it (a subprocess, 1 and 2 ranks)."""
 
 import json
-import os
 import xml.etree.ElementTree as ET
 
 import h5py

@@ -7,8 +7,6 @@ against what the inputs say; plus serial unit tests on synthetic fields.
 
 import json
 import os
-import subprocess
-import sys
 
 import h5py
 import numpy as np
@@ -30,17 +28,7 @@ SMALL_3D = ["-level", "5", "-coarse_level", "4", "-max_it", "3"]
 
 def run_postprocess(args, ranks: int = 1, timeout: float = 300):
     """``python -m petscavg.postprocess`` as a user runs it (under mpirun for ranks > 1)."""
-    env = dict(os.environ)
-    env.update(OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
-               OMPI_MCA_rmaps_base_oversubscribe="1", H5PY_ALWAYS_USE_MPI="1")
-    for key in list(env):  # a test under mpirun must not hand its MPI job to the child
-        if key.startswith(("OMPI_COMM_WORLD", "PMIX_", "OMPI_MCA_ess", "OMPI_MCA_orte",
-                           "OMPI_MCA_pmix")):
-            del env[key]
-    cmd = [sys.executable, "-m", "petscavg.postprocess", *args]
-    if ranks > 1:
-        cmd = ["mpirun", "-n", str(ranks), *cmd]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+    return run_cli(args, ranks=ranks, timeout=timeout, module="petscavg.postprocess")
 
 
 def assert_picture(path):
