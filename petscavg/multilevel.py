@@ -89,6 +89,7 @@ class Averager:
         self.history: list[Alternation] = []
         self.levels_done: list[LevelSummary] = []
         self.result: dict = {}
+        self.series: output.TimeSeries | None = None
 
     def run(self, write: bool = True) -> dict:
         prm = self.params
@@ -96,6 +97,8 @@ class Averager:
         V_prev = None
         u_prev: list = []
         t_start = time.perf_counter()
+        if write and prm.monitor_output > 0:
+            self.series = output.TimeSeries(prm.outdir, self.comm.tompi4py())
         try:
             for k, level in enumerate(levels):
                 V, us, inputs, masks, summary = self._run_level(level, V_prev, u_prev)
@@ -214,6 +217,8 @@ class Averager:
                     seconds=time.perf_counter() - t0)
                 self.history.append(record)
                 log.info(record.line())
+                if self.series is not None and it % prm.monitor_output == 0:
+                    self.series.add(level, V, inputs, masks, us, prm, self._frame_attrs())
                 quiet = quiet + 1 if change < prm.threshold else 0
                 if quiet >= 2:  # twice in a row: a single slow alternation is not convergence
                     converged = True

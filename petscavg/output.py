@@ -112,18 +112,24 @@ class LevelWriter:
 
     def xdmf(self) -> str:
         """XDMF 3 text: a 3DCoRectMesh (2D grids as 1 x ny x nx), z, y, x order throughout."""
+        return xdmf_document([self.grid_xml()])
+
+    def grid_xml(self, time: float | None = None, h5_ref: str | None = None) -> str:
+        """The <Grid> element of this level's fields (``h5_ref``: the HDF5 file's path as
+        the XDMF file refers to it; default its base name)."""
         lev = self.level
         n, h = lev.n, lev.h
         nodes = [n] * lev.dim + [1] * (3 - lev.dim)  # x, y, z
         cells = [n - 1] * lev.dim + [1] * (3 - lev.dim)
         ndims = " ".join(map(str, reversed(nodes)))
         cdims = " ".join(map(str, reversed(cells)))
-        h5 = os.path.basename(self.h5_path)
+        h5 = h5_ref or os.path.basename(self.h5_path)
         out = [
-            '<?xml version="1.0" ?>',
-            '<Xdmf Version="3.0" xmlns:xi="http://www.w3.org/2001/XInclude">',
-            "  <Domain>",
             f'    <Grid Name="level{lev.level}" GridType="Uniform">',
+        ]
+        if time is not None:
+            out.append(f'      <Time Value="{time:g}"/>')
+        out += [
             f'      <Topology TopologyType="3DCoRectMesh" Dimensions="{ndims}"/>',
             '      <Geometry GeometryType="ORIGIN_DXDYDZ">',
             '        <DataItem Dimensions="3" NumberType="Float" Precision="8" '
@@ -148,13 +154,27 @@ class LevelWriter:
                 f'Format="HDF">{h5}:/{name}</DataItem>',
                 "      </Attribute>",
             ]
-        out += ["    </Grid>", "  </Domain>", "</Xdmf>", ""]
+        out.append("    </Grid>")
         return "\n".join(out)
 
 
+
+
+def xdmf_document(grids: list[str], temporal: bool = False) -> str:
+    """An XDMF 3 document holding the given <Grid> elements (a time series if temporal)."""
+    head = ['<?xml version="1.0" ?>',
+            '<Xdmf Version="3.0" xmlns:xi="http://www.w3.org/2001/XInclude">', "  <Domain>"]
+    if temporal:
+        head.append('    <Grid Name="series" GridType="Collection" CollectionType="Temporal">')
+        tail = ["    </Grid>", "  </Domain>", "</Xdmf>", ""]
+    else:
+        tail = ["  </Domain>", "</Xdmf>", ""]
+    return "\n".join(head + grids + tail)
+
+
 def write_level(path_stem: str, level: Level, V: PETSc.Vec, inputs: list, masks: list,
-                displacements: list, params, extra_attrs: dict | None = None) -> None:
-    """All fields of one level.  Collective."""
+                displacements: list, params, extra_attrs: dict | None = None) -> LevelWriter:
+    """All fields of one level; returns the (closed) writer.  Collective."""
     material = (params.a1, params.a2, params.a3, params.p, params.q, params.r, params.s)
     attrs = {
         "dimension": level.dim,
@@ -200,6 +220,33 @@ def write_level(path_stem: str, level: Level, V: PETSc.Vec, inputs: list, masks:
             writer.cell_field(f"area_{i}", diag["area"])
         writer.cell_field(f"energy_density_{i}", diag["energy_density"])
     writer.close()
+    return writer
+
+
+class TimeSeries:
+    """``monitor.xdmf``: a temporal collection of snapshots (``-monitor_output N``) that
+    ParaView plays; snapshot k is ``monitor/step_<k>.h5``.  Collective."""
+
+    def __init__(self, outdir: str, comm):
+        self.outdir = outdir
+        self.comm = comm
+        self.grids: list[str] = []
+        if comm.rank == 0:
+            os.makedirs(os.path.join(outdir, "monitor"), exist_ok=True)
+        comm.Barrier()
+
+    def add(self, level: Level, V, inputs, masks, displacements, params, attrs) -> None:
+        k = len(self.grids)
+        stem = os.path.join(self.outdir, "monitor", f"step_{k:04d}")
+        attrs = dict(attrs or {}, step=k)
+        writer = write_level(stem, level, V, inputs, masks, displacements, params, attrs)
+        self.grids.append(writer.grid_xml(time=k, h5_ref=f"monitor/step_{k:04d}.h5"))
+        if self.comm.rank == 0:
+            path = os.path.join(self.outdir, "monitor.xdmf")
+            with open(path + ".partial", "w") as f:
+                f.write(xdmf_document(self.grids, temporal=True))
+            os.replace(path + ".partial", path)
+        self.comm.Barrier()
 
 
 def write_summary(path: str, summary: dict, comm) -> None:

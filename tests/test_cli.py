@@ -142,3 +142,21 @@ def test_bad_input_files(tmp_path, ranks):
         assert len(lines) == ranks and all(culprit in ln for ln in lines), (name, lines)
         assert "Traceback" not in result.stderr
         assert not out.exists() or not (out / "summary.json").exists()
+
+
+def test_monitor_time_series(tmp_path):
+    """-monitor_output N: a snapshot every N alternations, played by ParaView as a series."""
+    out = tmp_path / "mon"
+    result = run_cli(["-outdir", str(out), "-level", "5", "-max_it", "4", "-monitor_output", "2",
+                      "-figures", "0"], ranks=2)
+    assert result.returncode == 0, result.stderr
+    root = ET.parse(out / "monitor.xdmf").getroot()
+    series = root.find(".//Grid[@CollectionType='Temporal']")
+    steps = series.findall("Grid")
+    assert len(steps) == 4  # levels 4 and 5, 4 alternations each, every 2nd
+    assert [float(g.find("Time").get("Value")) for g in steps] == [0, 1, 2, 3]
+    for k, grid in enumerate(steps):
+        ref = grid.find(".//Attribute[@Name='V']/DataItem").text.split(":")[0]
+        assert ref == f"monitor/step_{k:04d}.h5"
+        with h5py.File(out / ref, "r") as f:
+            assert f.attrs["step"] == k and f["V"].shape[0] == (17 if k < 2 else 33)
