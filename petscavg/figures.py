@@ -173,7 +173,7 @@ def _title(fig, *pieces: str) -> None:
 def _save(fig, path: str) -> str:
     folder, name = os.path.split(path)
     partial = os.path.join(folder, ".partial-" + name)
-    fig.savefig(partial, format="png", dpi=_DPI)
+    fig.savefig(partial, format="png", dpi=_DPI, bbox_inches="tight")  # keeps legends below
     os.replace(partial, path)
     return path
 
@@ -434,7 +434,10 @@ def draw_deformations(result: Result, length_range: Optional[tuple] = None,
         legend = [Patch(facecolor=_CHECK_COLOURS[0], edgecolor="0.5", label="outside $\\chi_i$"),
                   Patch(facecolor=_CHECK_COLOURS[3], edgecolor="0.5", label="inside $\\chi_i$"),
                   Line2D([], [], color="red", lw=1.0, label="average object")]
-        fig.legend(handles=legend, loc="outside lower left", ncol=3, frameon=False)
+        # below the panels; plain "lower left" + anchor works with matplotlib 3.6 (Debian's,
+        # pulled in by paraview) as well as with newer releases ("outside ..." needs 3.7)
+        fig.legend(handles=legend, loc="upper left", bbox_to_anchor=(0.0, 0.0), ncol=3,
+                   frameon=False)
         iso = "\\sqrt{%d}" % dim
         bars = {"length": f"$|D\\Phi|_2$ (isometry ${iso}$)",
                 "area": f"$|\\mathrm{{cof}}\\,D\\Phi|_2$ (isometry ${iso}$)",
