@@ -100,24 +100,6 @@ def _outside3(px, py, pz):
     return px < 0.0 or px > 1.0 or py < 0.0 or py > 1.0 or pz < 0.0 or pz > 1.0
 
 
-@njit(cache=True)
-def deformed_points(u, corner, x0, xq, N, dim):
-    """Phi at every Gauss point of every owned cell: (ncell, nq, d)."""
-    ncell, nc = corner.shape
-    nq = xq.shape[0]
-    out = np.empty((ncell, nq, dim))
-    for e in range(ncell):
-        for q in range(nq):
-            for k in range(dim):
-                out[e, q, k] = x0[e, k] + xq[q, k]
-            for c in range(nc):
-                nc_val = N[q, c]
-                node = corner[e, c]
-                for k in range(dim):
-                    out[e, q, k] += nc_val * u[node, k]
-    return out
-
-
 # ---------------------------------------------------------------------------------------------
 # scratch buffer layout (row numbers; a row has Q = 2^d entries, one per point or corner)
 
@@ -1015,20 +997,4 @@ def cell_values(field, corner, N):
             for c in range(nc):
                 acc += N[q, c] * fc[c]
             out[e, q] = acc
-    return out
-
-
-@njit(cache=True)
-def cell_gradients(u, corner, dN, dim):
-    """D u at every Gauss point of every owned cell: (ncell, nq, d, d)."""
-    ncell, nc = corner.shape
-    nq = dN.shape[0]
-    out = np.zeros((ncell, nq, dim, dim))
-    for e in range(ncell):
-        for q in range(nq):
-            for c in range(nc):
-                node = corner[e, c]
-                for i in range(dim):
-                    for j in range(dim):
-                        out[e, q, i, j] += u[node, i] * dN[q, c, j]
     return out

@@ -413,9 +413,3 @@ def stress(F: np.ndarray, params) -> np.ndarray:
     flat = np.ascontiguousarray(F.reshape(-1, F.shape[-2], F.shape[-1]))
     _, P = _density_many(flat, *map(float, params), True)
     return P.reshape(F.shape)
-
-
-def cofactor_norm(F: np.ndarray) -> np.ndarray:
-    """|cof F|_2 for matrices F (..., d, d) with det F != 0 (cof F = det F F^-T)."""
-    det = np.linalg.det(F)
-    return np.linalg.norm(det[..., None, None] * np.linalg.inv(F).swapaxes(-1, -2), axis=(-2, -1))
