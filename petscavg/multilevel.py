@@ -105,7 +105,8 @@ class Averager:
                 self.levels_done.append(summary)
                 finest = k == len(levels) - 1
                 if write:
-                    os.makedirs(prm.outdir, exist_ok=True) if self.comm.rank == 0 else None
+                    if self.comm.rank == 0:
+                        os.makedirs(prm.outdir, exist_ok=True)
                     self.comm.tompi4py().Barrier()
                     stems = [os.path.join(prm.outdir, f"average_level{level.level}")]
                     if finest:

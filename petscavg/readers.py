@@ -746,38 +746,43 @@ def _edge_function(ids: np.ndarray, pu: np.ndarray, pv: np.ndarray, tri: np.ndar
 # Resampling onto the nodes of Omega
 
 
-def _resample_raster(source: _Source, frame_matrix: np.ndarray, frame_offset: np.ndarray,
-                     resolution: int) -> np.ndarray:
-    """Anti-aliased resampling of a raster source onto the resolution^d nodes of Omega."""
+def _resampling_map(source: _Source, frame_matrix: np.ndarray, frame_offset: np.ndarray,
+                    resolution: int, source_offset: np.ndarray) -> tuple:
+    """Affine map from the C-order node index of Omega to the source index, and the
+    anti-aliasing width (source voxels) per source axis."""
     d = source.dim
     h = 1.0 / (resolution - 1)
     inv = np.linalg.inv(source.matrix)
     # source index = inv (F (h P t) + f - b) for the C-order target index t
     matrix = inv @ frame_matrix @ (h * _reversal(d))
-    offset = inv @ (frame_offset - source.offset)
+    offset = inv @ (frame_offset - source_offset)
     factor = np.linalg.norm(matrix, axis=1)  # source voxels per node step, per source axis
-    sigma = np.maximum(0.5, (factor - 1.0) / 2.0)
+    return matrix, offset, np.maximum(0.5, (factor - 1.0) / 2.0)
+
+
+def _resample_raster(source: _Source, frame_matrix: np.ndarray, frame_offset: np.ndarray,
+                     resolution: int) -> np.ndarray:
+    """Anti-aliased resampling of a raster source onto the resolution^d nodes of Omega."""
+    matrix, offset, sigma = _resampling_map(source, frame_matrix, frame_offset, resolution,
+                                            source.offset)
     pad = np.ceil(3.0 * sigma).astype(int) + 1
     field = np.pad(source.mask.astype(np.float32), [(p, p) for p in pad])
     field = ndimage.gaussian_filter(field, sigma, mode="constant", truncate=3.0)
-    values = ndimage.affine_transform(field, matrix, offset + pad, output_shape=(resolution,) * d,
-                                      order=1, mode="constant", cval=0.0, prefilter=False)
+    values = ndimage.affine_transform(field, matrix, offset + pad,
+                                      output_shape=(resolution,) * source.dim, order=1,
+                                      mode="constant", cval=0.0, prefilter=False)
     return values > 0.5
 
 
 def _resample_grey(source: _Source, frame_matrix: np.ndarray, frame_offset: np.ndarray,
                    resolution: int) -> np.ndarray:
     """The grey raster resampled like ``_resample_raster``, border values continued."""
-    d = source.dim
-    h = 1.0 / (resolution - 1)
-    inv = np.linalg.inv(source.matrix)
-    matrix = inv @ frame_matrix @ (h * _reversal(d))
-    offset = inv @ (frame_offset - source.grey_offset)
-    factor = np.linalg.norm(matrix, axis=1)
-    sigma = np.maximum(0.5, (factor - 1.0) / 2.0)
+    matrix, offset, sigma = _resampling_map(source, frame_matrix, frame_offset, resolution,
+                                            source.grey_offset)
     field = ndimage.gaussian_filter(source.grey, sigma, mode="nearest", truncate=3.0)
-    return ndimage.affine_transform(field, matrix, offset, output_shape=(resolution,) * d,
-                                    order=1, mode="nearest", prefilter=False)
+    return ndimage.affine_transform(field, matrix, offset,
+                                    output_shape=(resolution,) * source.dim, order=1,
+                                    mode="nearest", prefilter=False)
 
 
 def _grey_option() -> bool:
