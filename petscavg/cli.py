@@ -16,18 +16,9 @@ import traceback
 from petsc4py import PETSc
 
 from .errors import ConvergenceError, UserError
+from .logs import configure_logging
 
 log = logging.getLogger("petscavg")
-
-
-def configure_logging(rank: int) -> None:
-    """Rank 0 logs at INFO to stdout, the other ranks only warnings."""
-    handler = logging.StreamHandler(sys.stdout if rank == 0 else sys.stderr)
-    handler.setFormatter(logging.Formatter("%(message)s"))
-    root = logging.getLogger("petscavg")
-    root.handlers[:] = [handler]
-    root.setLevel(logging.INFO if rank == 0 else logging.WARNING)
-    root.propagate = False
 
 
 def agree(comm, error: Exception | None) -> None:
@@ -44,7 +35,7 @@ def agree(comm, error: Exception | None) -> None:
 
 def load_shapes(params, comm) -> list:
     """The input shapes, as MaskShape objects, checked collectively.  Collective."""
-    from .shapes import GENERATORS, generated_shape
+    from .inputs.shapes import GENERATORS, generated_shape
 
     shapes, error = [], None
     try:
@@ -57,13 +48,14 @@ def load_shapes(params, comm) -> list:
         if generated:
             shapes = [generated_shape(s, resolution) for s in specs]
         else:
-            from .readers import expand_inputs, read_shapes
+            from .inputs.paths import expand_inputs
+            from .inputs.readers import read_shapes
 
             shapes = read_shapes(
                 expand_inputs(files), resolution=resolution, margin=params.margin,
                 align=params.align, label=params.label, components=params.components,
                 threshold=None if params.grey_threshold == -1.0 else params.grey_threshold,
-                grey=params.grey)
+                grey=bool(params.grey))
         dims = {s.dim for s in shapes}
         if len(dims) > 1:
             raise UserError("inputs mix 2D and 3D shapes")
@@ -83,8 +75,8 @@ def load_shapes(params, comm) -> list:
 
 def performance(mpi, params) -> dict:
     """Peak memory per rank, kernel throughput and (with -bench) the triad bandwidth."""
-    from .benchmark import peak_memory_mb, triad_bandwidth
-    from .energy import KERNEL_STATS as k
+    from .output.performance import peak_memory_mb, triad_bandwidth
+    from .model.energy import KERNEL_STATS as k
 
     perf = {
         "peak_memory_mb_per_rank": mpi.allgather(peak_memory_mb()),
@@ -96,9 +88,7 @@ def performance(mpi, params) -> dict:
         "kernel_per_level": {str(lv): {"calls": c, "points": p, "ns_per_point": 1e9 * s / max(p, 1)}
                              for lv, (c, p, s) in k.per_level.items()},
     }
-    from petsc4py import PETSc
-
-    if PETSc.Options().getBool("bench", False):
+    if params.bench:
         perf["triad_gb_per_s_per_rank"] = mpi.allgather(triad_bandwidth())
     return perf
 
@@ -112,6 +102,10 @@ def run(files: list[str], want_help: bool) -> int:
     if want_help:
         if mpi.rank == 0:
             print(usage())
+            print("\nPETSc options of the solvers (with their current values):", flush=True)
+        from .solvers.help import print_solver_help
+
+        print_solver_help(comm)
         return 0
     t0 = time.perf_counter()
     averager = None
@@ -119,8 +113,8 @@ def run(files: list[str], want_help: bool) -> int:
         params = read_parameters(files)
         params.validate()
         shapes = load_shapes(params, mpi)
-        from .multilevel import Averager
-        from . import output
+        from .solvers.multilevel import Averager
+        from .output import fields as output
         import os
 
         log.info(f"petscavg: {len(shapes)} shapes ({shapes[0].dim}D), levels "
@@ -132,7 +126,7 @@ def run(files: list[str], want_help: bool) -> int:
         summary["complete"] = False  # until the pictures and surfaces are written too
         path = os.path.join(params.outdir, "summary.json")
         output.write_summary(path, summary, mpi)
-        from .postprocess import postprocess
+        from .post.postprocess import postprocess
 
         postprocess(params.outdir, mpi, figures=params.figures)
         summary["complete"] = True

@@ -9,12 +9,14 @@ An options file is a list of options: ``-options_file inputs/bars2d.opts``.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Optional
 
 from petsc4py import PETSc
 
 from .errors import UserError
+from .solvers.segmentation import SegmentationParameters
+from .weights import parse_weights
 
 DEFAULT_SHAPES = "bar:180,bar:118"
 
@@ -57,48 +59,72 @@ OPTIONS = [
      "instead of thresholding them"),
     ("monitor_output", int, 0, "also write a time series every N alternations (0: never)"),
     ("figures", bool, True, "write PNG figures of the result"),
+    ("bench", bool, False, "also measure the triad bandwidth for the performance report"),
+    # Segmentation of grey images (4.1), for grey values in [0, 1] on Omega = [0, 1]^d with
+    # eps = h.  Only two ratios matter for the minimiser.  sqrt(beta / alpha) = 0.03 is the
+    # length over which u is smoothed away from edges (it suppresses pixel noise before the
+    # v-step sees |grad u|^2).  An edge of contrast J whose gradient is spread over a width w
+    # is marked (v -> 0) when 4 eps beta (J / w)^2 / nu >> 1, so beta / nu = 1 marks unit
+    # jumps blurred over a few cells on every level from 2^4 to 2^8 cells, while the smoothed
+    # noise of a 10-20 % noisy image stays far below the threshold.  alpha is of the paper's
+    # order (figure 3.1); the alternation converges fast on coarse levels and creeps on fine
+    # noisy ones, hence the cap of 10 alternations.
+    ("seg_alpha", float, 1e10, "segmentation (4.1): weight alpha of the fidelity to the image"),
+    ("seg_beta", float, 1e7, "segmentation (4.1): weight beta of the smoothing of u"),
+    ("seg_nu", float, 1e7, "segmentation (4.1): weight nu of the edge length"),
+    ("seg_k", float, 0.0, "segmentation (4.1): k of (v^2 + k)"),
+    ("seg_iterations", int, 10, "segmentation (4.1): maximum alternations per level"),
+    ("seg_tol", float, 1e-3, "segmentation (4.1): stop when max |v - v_old| < tol"),
 ]
 
-_DEFAULTS = {name: default for name, _, default, _ in OPTIONS}
+_D = {name: default for name, _, default, _ in OPTIONS}
 
 
 @dataclass
 class Parameters:
-    """All parameters of a run.  Built with :func:`read_parameters` (not collective)."""
+    """All parameters of a run, one field per row of :data:`OPTIONS` (whose defaults they
+    take).  Built with :func:`read_parameters`; ``Parameters(level=5)`` in tests.  Not
+    collective."""
 
-    shapes: str = DEFAULT_SHAPES
-    outdir: str = ""
-    case: str = ""
-    level: int = 8
-    coarse_level: int = 4
-    gamma: float = 1e7
-    mu: float = 1e-2
-    a1: float = 1e10
-    a2: float = 0.0
-    a3: float = 1e10
-    p: float = 4.0
-    q: float = 4.0
-    r: float = 2.0
-    s: float = 2.0
-    delta: float = 1e-4
-    elastic_domain: str = "object"
-    weights: str = ""
-    eps_factor: float = 1.0
-    sigma: float = 0.05
-    descent_steps: int = 5
-    descent: str = "lmvm"
-    threshold: float = 2e-4
-    max_it: int = 60
-    resolution: int = 0
-    align: str = "centroid"
-    margin: float = 0.1
-    label: str = "nonzero"
-    components: int = 0
-    grey_threshold: float = -1.0
-    grey: bool = False
-    monitor_output: int = 0
-    figures: bool = True
-    options_files: list = field(default_factory=list)
+    shapes: str = _D["shapes"]
+    outdir: str = _D["outdir"]
+    case: str = _D["case"]
+    level: int = _D["level"]
+    coarse_level: int = _D["coarse_level"]
+    gamma: float = _D["gamma"]
+    mu: float = _D["mu"]
+    a1: float = _D["a1"]
+    a2: float = _D["a2"]
+    a3: float = _D["a3"]
+    p: float = _D["p"]
+    q: float = _D["q"]
+    r: float = _D["r"]
+    s: float = _D["s"]
+    delta: float = _D["delta"]
+    elastic_domain: str = _D["elastic_domain"]
+    weights: str = _D["weights"]
+    eps_factor: float = _D["eps_factor"]
+    sigma: float = _D["sigma"]
+    descent_steps: int = _D["descent_steps"]
+    descent: str = _D["descent"]
+    threshold: float = _D["threshold"]
+    max_it: int = _D["max_it"]
+    resolution: int = _D["resolution"]
+    align: str = _D["align"]
+    margin: float = _D["margin"]
+    label: str = _D["label"]
+    components: int = _D["components"]
+    grey_threshold: float = _D["grey_threshold"]
+    grey: bool = _D["grey"]
+    monitor_output: int = _D["monitor_output"]
+    figures: bool = _D["figures"]
+    bench: bool = _D["bench"]
+    seg_alpha: float = _D["seg_alpha"]
+    seg_beta: float = _D["seg_beta"]
+    seg_nu: float = _D["seg_nu"]
+    seg_k: float = _D["seg_k"]
+    seg_iterations: int = _D["seg_iterations"]
+    seg_tol: float = _D["seg_tol"]
 
     @property
     def homogeneous(self) -> bool:
@@ -109,20 +135,13 @@ class Parameters:
 
     def weights_for(self, n: int) -> list[float]:
         """Per-shape weights lambda_i, normalised to sum 1 (default 1/n)."""
-        if not self.weights:
-            return [1.0 / n] * n
-        try:
-            w = [float(x) for x in self.weights.split(",")]
-        except ValueError:
-            raise UserError(f"-weights: not a list of numbers: '{self.weights}'") from None
-        if len(w) != n:
-            raise UserError(f"-weights: {len(w)} weights for {n} shapes")
-        if any(x < 0 for x in w):
-            raise UserError("-weights: weights must be non-negative")
-        total = sum(w)
-        if total <= 0:
-            raise UserError("-weights: at least one weight must be positive")
-        return [x / total for x in w]
+        return parse_weights(self.weights, n)
+
+    def segmentation(self) -> SegmentationParameters:
+        """The weights and limits of the grey-image segmentation (``-seg_*``)."""
+        return SegmentationParameters(alpha=self.seg_alpha, beta=self.seg_beta, nu=self.seg_nu,
+                                      k=self.seg_k, iterations=self.seg_iterations,
+                                      tol=self.seg_tol)
 
     def as_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -173,13 +192,7 @@ class Parameters:
                             "(or -1: Otsu)")
         if not self.shape_list():
             raise UserError("no input shapes (-shapes or files on the command line)")
-
-
-def default_option(name: str, value: str) -> None:
-    """Set a solver option unless the user gave it (the command line always wins)."""
-    opts = PETSc.Options()
-    if not opts.hasName(name):
-        opts.setValue(name, value)
+        self.segmentation().validate()
 
 
 def _get(opts: PETSc.Options, name: str, kind, default):
@@ -239,10 +252,6 @@ def usage() -> str:
     ]
     for name, kind, default, text in OPTIONS:
         lines.append(f"  -{name:<16s} {text} ({default!r})")
-    from .segmentation import DEFAULTS as seg
-
-    for name, value in seg.items():
-        lines.append(f"  -seg_{name:<12s} segmentation of grey images, (4.1) ({value!r})")
     lines += [
         "",
         "solver options: -v_ksp_* (phase-field system), -phi_tao_* (deformations),",

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 from petsc4py import PETSc
 
-from petscavg.energy import LevelProblem
-from petscavg.grid import create_hierarchy
+from petscavg.model.energy import LevelProblem
+from petscavg.grid.level import create_hierarchy
 from petscavg.options import Parameters
-from petscavg.phasefield import input_fields
-from petscavg.shapes import generated_shape
+from petscavg.model.phasefields import input_fields
+from petscavg.inputs.shapes import generated_shape
 
 
 def small_problem(dim: int = 2, level: int = 4, specs=None, **overrides):
@@ -58,7 +58,7 @@ def bend_angle(h5_path: str, spec: str = "bar:180", shape: int = 0) -> float:
     import h5py
     from scipy.interpolate import RegularGridInterpolator
 
-    from petscavg.shapes import GENERATORS
+    from petscavg.inputs.shapes import GENERATORS
 
     kind, _, arg = spec.partition(":")
     inside = GENERATORS[kind](arg, 2)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from petsc4py import PETSc
 
-from petscavg.grid import create_hierarchy
+from petscavg.grid.level import create_hierarchy
 
 
 @pytest.mark.mpi

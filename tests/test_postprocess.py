@@ -16,10 +16,12 @@ from petsc4py import PETSc
 
 from problems import run_cli
 
-from petscavg import nifti, surfaces
-from petscavg.figures import isometry_range
-from petscavg.postprocess import PostprocessError, postprocess, run_on_root
-from petscavg.shapes import Frame
+from petscavg.post import nifti, surfaces
+from petscavg.post.figures import isometry_range
+from petscavg.post.postprocess import postprocess
+from petscavg.post.result import PostprocessError, run_on_root
+from petscavg.inputs.meshes import edge_counts
+from petscavg.inputs.placement import Frame
 
 FIGURES = ["inputs.png", "average.png", "deformations.png", "energy.png"]
 SMALL_2D = ["-level", "5", "-coarse_level", "4", "-max_it", "5"]
@@ -27,8 +29,8 @@ SMALL_3D = ["-level", "5", "-coarse_level", "4", "-max_it", "3"]
 
 
 def run_postprocess(args, ranks: int = 1, timeout: float = 300):
-    """``python -m petscavg.postprocess`` as a user runs it (under mpirun for ranks > 1)."""
-    return run_cli(args, ranks=ranks, timeout=timeout, module="petscavg.postprocess")
+    """``python -m petscavg.post`` as a user runs it (under mpirun for ranks > 1)."""
+    return run_cli(args, ranks=ranks, timeout=timeout, module="petscavg.post")
 
 
 def assert_picture(path):
@@ -56,7 +58,7 @@ def image_masks():
 
 @pytest.fixture(scope="module")
 def image_run(tmp_path_factory):
-    """A 2D run on two PNG images, with the figures, then ``python -m petscavg.postprocess``."""
+    """A 2D run on two PNG images, with the figures, then ``python -m petscavg.post``."""
     from PIL import Image
 
     folder = tmp_path_factory.mktemp("images")
@@ -194,7 +196,7 @@ def test_average_surface_closed_with_the_mask_volume(nifti_run):
     for ext in ("stl", "ply", "vtu"):
         mesh = meshio.read(out / f"average_surface.{ext}")
         triangles = mesh.cells_dict["triangle"]
-        counts = surfaces.edge_counts(triangles)
+        counts = edge_counts(triangles)
         assert np.all(counts == 2), f"{ext}: {np.sum(counts != 2)} edges not shared by two"
         volumes.append(surfaces.enclosed_volume(mesh.points, triangles))
     assert np.allclose(volumes, volumes[0], rtol=1e-5)
@@ -218,7 +220,7 @@ def test_input_surfaces_near_the_average_for_identical_inputs(nifti_run):
                                                     ** (1 / 3))
     for i in range(2):
         mesh = meshio.read(out / f"input_{i}_surface.vtu")
-        assert np.all(surfaces.edge_counts(mesh.cells_dict["triangle"]) == 2)
+        assert np.all(edge_counts(mesh.cells_dict["triangle"]) == 2)
         distance = mesh.point_data["distance"]
         assert distance.shape == (mesh.points.shape[0],)
         assert np.all(np.isfinite(distance))
@@ -282,7 +284,7 @@ def test_marching_surface_of_a_ball_and_its_signed_distance():
     h = 1.0 / (n - 1)
     field = ball_field(n, radius, centre=(0.48, 0.5, 0.53))
     points, faces = surfaces.marching_surface(field, h)
-    assert np.all(surfaces.edge_counts(faces) == 2)
+    assert np.all(edge_counts(faces) == 2)
     assert surfaces.enclosed_volume(points, faces) == pytest.approx(4 / 3 * np.pi * radius**3,
                                                                    rel=0.02)
     centre = np.array([0.48, 0.5, 0.53])
@@ -301,7 +303,7 @@ def test_marching_surface_touching_the_boundary_is_closed():
     field = np.zeros((n, n, n))
     field[:, 4:12, 5:10] = 1.0  # a bar through the whole z range
     points, faces = surfaces.marching_surface(field, 1.0 / (n - 1))
-    assert np.all(surfaces.edge_counts(faces) == 2)
+    assert np.all(edge_counts(faces) == 2)
     assert surfaces.marching_surface(np.zeros((n, n, n)), 1.0 / (n - 1)) is None
 
 
@@ -344,7 +346,7 @@ def test_readers_record_the_input_raster(tmp_path):
     import nibabel as nib
     from PIL import Image
 
-    from petscavg.readers import read_shapes
+    from petscavg.inputs.readers import read_shapes
 
     image = image_masks()[0]
     Image.fromarray((image * 255).astype(np.uint8)).save(tmp_path / "blob.png")

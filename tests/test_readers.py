@@ -20,7 +20,10 @@ from PIL import Image
 from scipy.spatial import ConvexHull
 
 from petscavg.errors import UserError
-from petscavg.readers import expand_inputs, keep_largest_components, read_shapes, voxelize_surface
+from petscavg.inputs.meshes import voxelize_surface
+from petscavg.inputs.paths import expand_inputs
+from petscavg.inputs.readers import read_shapes
+from petscavg.inputs.sources import keep_largest_components
 
 DATA = os.path.normpath(os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data"))
 
@@ -319,7 +322,7 @@ def test_mesh_formats_sphere_volume(tmp_path, suffix, caplog):
     points, tri, volume = sphere_mesh()
     path = tmp_path / f"sphere{suffix}"
     meshio.write_points_cells(str(path), points, [("triangle", tri)])
-    with caplog.at_level(logging.WARNING, logger="petscavg.readers"):
+    with caplog.at_level(logging.WARNING, logger="petscavg.inputs.readers"):
         (shape,) = read_shapes([str(path)], resolution=65, align="centroid")
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
     assert shape.frame.units == "mesh"
@@ -344,7 +347,7 @@ def test_open_mesh_warns_and_still_voxelises(tmp_path, caplog):
     points, tri, volume = sphere_mesh()
     path = tmp_path / "open.stl"
     meshio.write_points_cells(str(path), points, [("triangle", tri[1:])])
-    with caplog.at_level(logging.WARNING, logger="petscavg.readers"):
+    with caplog.at_level(logging.WARNING, logger="petscavg.inputs.readers"):
         (shape,) = read_shapes([str(path)], resolution=65)
     messages = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert any("open.stl" in m and "not closed" in m and "3 open edges" in m for m in messages)
@@ -533,7 +536,7 @@ def test_data_visible_human_patellae(caplog):
     folder = _data("3d_meshes", "visible_human_bones")
     names = [os.path.join(folder, f"VHF_{side}_Bone_Patella_smooth.stl")
              for side in ("Left", "Right")]
-    with caplog.at_level(logging.WARNING, logger="petscavg.readers"):
+    with caplog.at_level(logging.WARNING, logger="petscavg.inputs.readers"):
         left, right = read_shapes(names, resolution=65, align="principal")
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING]  # closed meshes
     for name, s in zip(names, (left, right)):

@@ -8,6 +8,8 @@ test marked ``mpi`` gives the same numbers on any number of ranks.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from petsc4py import PETSc
@@ -15,14 +17,17 @@ from PIL import Image
 from scipy import ndimage
 
 from petscavg.errors import UserError
-from petscavg.grid import create_hierarchy
-from petscavg.kernels.assembly import cell_values
+from petscavg.grid.level import create_hierarchy
+from petscavg.kernels.fem import cell_values
 from petscavg.kernels.fem import gradient_norm2, weighted_stencil
-from petscavg.phasefield import destroy_all, input_fields
-from petscavg.readers import read_shapes
-from petscavg.segmentation import (DEFAULTS, GreyShape, Segmentation,
-                                   SegmentationParameters)
-from petscavg.shapes import MaskShape
+from petscavg.model.phasefields import destroy_all, input_fields
+from petscavg.inputs.readers import read_shapes
+from petscavg.inputs.grey import GreyShape
+from petscavg.options import Parameters, read_parameters
+from petscavg.solvers.segmentation import Segmentation, segmented_fields
+
+DEFAULTS = Parameters().segmentation()
+from petscavg.inputs.shapes import MaskShape
 
 RADIUS = 0.3
 CENTRE = np.array([0.5, 0.5])
@@ -159,7 +164,7 @@ def test_taylor_gradients(dim):
     u0 = smooth_field(lev, (2, 1, 1))
     u = smooth_field(lev, (1, 3, 2), offset=0.4)
     v = smooth_field(lev, (2, 2, 1), offset=0.6, amplitude=0.3)
-    params = SegmentationParameters(k=1e-3)
+    params = dataclasses.replace(DEFAULTS, k=1e-3)
     with Segmentation(lev, lev.h, params) as seg:
         rng = np.random.default_rng(1)
         grad = u.duplicate()
@@ -224,7 +229,7 @@ def test_half_steps_are_exact_minimisers():
     u = u0.copy()
     v = u0.duplicate()
     v.set(1.0)
-    with Segmentation(lev, lev.h) as seg:
+    with Segmentation(lev, lev.h, DEFAULTS) as seg:
         for step in range(2):  # two alternations: the second starts from edges already found
             for which in ("u", "v"):
                 if which == "u":
@@ -248,7 +253,7 @@ def test_energy_decreases_monotonically():
     """E_AT after every half-step never increases, and the alternation stops on its own."""
     lev = make_level(2, 6)
     u0 = image_vector(lev, disc_shape(lev.n))
-    with Segmentation(lev, lev.h, SegmentationParameters(iterations=30)) as seg:
+    with Segmentation(lev, lev.h, dataclasses.replace(DEFAULTS, iterations=30)) as seg:
         u, v = seg.run(u0)
         energies = np.array(seg.energies)
         print("\nE_AT:", " ".join(f"{e:.8e}" for e in energies))
@@ -272,7 +277,7 @@ def test_disc_edge_phase_field():
     lev = make_level(2, 6)
     h = lev.h
     shape = disc_shape(129)  # a finer raster than the level: u0 is anti-aliased onto it
-    v, chi = shape.phase_fields(lev, lev.h)
+    v, chi = segmented_fields(lev, shape, lev.h, DEFAULTS)
     va, ca = gather(lev, v), gather(lev, chi)
     x = np.linspace(0.0, 1.0, lev.n)
     xx, yy = np.meshgrid(x, x)
@@ -305,7 +310,7 @@ def test_same_result_on_any_partition():
     for comm in (PETSc.COMM_WORLD, PETSc.COMM_SELF):
         lev = make_level(2, 6, comm)
         u0 = image_vector(lev, shape)
-        with Segmentation(lev, lev.h) as seg:
+        with Segmentation(lev, lev.h, DEFAULTS) as seg:
             u, v = seg.run(u0)
             results.append(dict(energies=np.array(seg.energies), alternations=seg.alternations,
                                 u=(u.norm(PETSc.NormType.NORM_1), u.norm()),
@@ -359,8 +364,9 @@ def test_read_shapes_grey(tmp_path):
     np.testing.assert_allclose(grey.signed_distance(pts), plain.signed_distance(pts))
 
     lev = make_level(2, 6, PETSc.COMM_SELF)
-    v, chi = grey.phase_fields(lev, lev.h)
-    vs, chis = input_fields(lev, [grey], lev.h)
+    v, chi = segmented_fields(lev, grey, lev.h, DEFAULTS)
+    vs, chis = input_fields(
+        lev, [grey], lev.h, lambda lv, sh, eps: segmented_fields(lv, sh, eps, DEFAULTS))
     sdf = grey.signed_distance(lev.node_coordinates())
     va, ca = v.getArray(), chi.getArray()
     far = np.abs(sdf) > 8 * lev.h
@@ -373,25 +379,15 @@ def test_read_shapes_grey(tmp_path):
     lev.destroy()
 
 
-def test_grey_option_selects_grey_shapes(tmp_path):
-    """``-grey 1`` in the options database turns read_shapes' default to grey shapes."""
-    path = str(tmp_path / "ellipse.png")
-    _write_ellipse(path)
-    opts = PETSc.Options()
-    assert type(read_shapes([path], resolution=33)[0]) is MaskShape
-    opts["grey"] = "1"
-    assert isinstance(read_shapes([path], resolution=33)[0], GreyShape)
-    assert type(read_shapes([path], resolution=33, grey=False)[0]) is MaskShape
-
-
 def test_segmentation_options():
-    """-seg_alpha ... -seg_tol are read from the options database; nonsense is a UserError."""
-    assert SegmentationParameters.from_options().as_dict() == DEFAULTS
+    """-seg_alpha ... -seg_tol are read from the options database into the segmentation's
+    parameters (other values keep the table's defaults); nonsense is a UserError."""
     opts = PETSc.Options()
     opts["seg_beta"] = "2e5"
     opts["seg_iterations"] = "3"
-    params = SegmentationParameters.from_options()
-    assert params.beta == 2e5 and params.iterations == 3 and params.alpha == DEFAULTS["alpha"]
+    params = read_parameters().segmentation()
+    assert params.beta == 2e5 and params.iterations == 3
+    assert params.alpha == DEFAULTS.alpha and params.beta != DEFAULTS.beta
     opts["seg_nu"] = "-1"
     with pytest.raises(UserError, match="seg_nu"):
-        SegmentationParameters.from_options()
+        read_parameters().validate()

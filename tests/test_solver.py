@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from petsc4py import PETSc
 
-from petscavg.multilevel import Averager
+from petscavg.solvers.multilevel import Averager
 from petscavg.options import Parameters
-from petscavg.shapes import generated_shape
-from petscavg.vstep import PhaseFieldSolver
+from petscavg.inputs.shapes import generated_shape
+from petscavg.solvers.phasefield import PhaseFieldSolver
 from problems import small_problem, smooth_displacement
 
 
@@ -87,7 +87,7 @@ def test_identical_inputs_keep_the_identity():
                 assert u.norm(PETSc.NormType.INFINITY) < 0.05 * lev.h
             # L1 distance between V and v_i: the minimiser differs from v_i only across the
             # edge layer of width eps, so it must fall like h
-            from petscavg.phasefield import input_fields
+            from petscavg.model.phasefields import input_fields
 
             v, chi = input_fields(lev, avg.shapes, lev.h)
             diff = avg.result["V"].copy()

@@ -976,25 +976,3 @@ def mismatch_system(u, corner, x0, xq, wq, N, va, vb, lo, shape, dim, h, n, scal
     _check(dim, corner, xq, N)
     kernel = _mismatch_system_2d if dim == 2 else _mismatch_system_3d
     kernel(u, corner, x0, xq, wq, N, va, vb, lo, shape, h, n, float(scale), stencil, rhs)
-
-
-# ---------------------------------------------------------------------------------------------
-# interpolation at the Gauss points
-
-
-@njit(**_OPTS)
-def cell_values(field, corner, N):
-    """Q1 interpolation of a ghosted nodal scalar field at every Gauss point: (ncell, nq)."""
-    ncell, nc = corner.shape
-    nq = N.shape[0]
-    out = np.empty((ncell, nq))
-    fc = np.empty(nc)
-    for e in range(ncell):
-        for c in range(nc):
-            fc[c] = field[corner[e, c]]
-        for q in range(nq):
-            acc = 0.0
-            for c in range(nc):
-                acc += N[q, c] * fc[c]
-            out[e, q] = acc
-    return out

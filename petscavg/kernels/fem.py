@@ -91,3 +91,21 @@ def weighted_stencil(mass_weight: np.ndarray, stiff_weight: np.ndarray, wq: np.n
     _weighted_stencil(mass_weight, stiff_weight, wnn, wgg, np.ascontiguousarray(cell_row),
                       np.ascontiguousarray(corner_row), np.ascontiguousarray(offset), stencil)
     return stencil
+
+
+@njit(**_OPTS)
+def cell_values(field, corner, N):
+    """Q1 interpolation of a ghosted nodal scalar field at every Gauss point: (ncell, nq)."""
+    ncell, nc = corner.shape
+    nq = N.shape[0]
+    out = np.empty((ncell, nq))
+    fc = np.empty(nc)
+    for e in range(ncell):
+        for c in range(nc):
+            fc[c] = field[corner[e, c]]
+        for q in range(nq):
+            acc = 0.0
+            for c in range(nc):
+                acc += N[q, c] * fc[c]
+            out[e, q] = acc
+    return out

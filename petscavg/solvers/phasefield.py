@@ -9,20 +9,8 @@ from __future__ import annotations
 
 from petsc4py import PETSc
 
-from .energy import LevelProblem
-from .errors import ConvergenceError
-
-
-def check_ksp(ksp: PETSc.KSP, what: str) -> int:
-    """Raise ConvergenceError with the reason's name unless ksp converged; returns its."""
-    reason = ksp.getConvergedReason()
-    its = ksp.getIterationNumber()
-    if reason < 0:
-        names = {v: k for k, v in vars(PETSc.KSP.ConvergedReason).items()
-                 if isinstance(v, int)}
-        raise ConvergenceError(f"{what}: KSP diverged ({names.get(reason, reason)}) "
-                               f"after {its} iterations")
-    return its
+from ..model.energy import LevelProblem
+from .checks import check_ksp
 
 
 class PhaseFieldSolver:

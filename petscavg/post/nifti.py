@@ -36,12 +36,12 @@ from typing import Optional
 import numpy as np
 from scipy import ndimage
 
-from .postprocess import Result
-from .shapes import Frame
+from .result import Result
+from ..inputs.paths import NIFTI_SUFFIXES
+from ..inputs.placement import Frame
+from ..output.atomic import atomic_path
 
 log = logging.getLogger(__name__)
-
-NIFTI_SUFFIXES = (".nii", ".nii.gz")
 
 
 def is_nifti_source(source: str) -> bool:
@@ -68,12 +68,6 @@ def omega_to_raster(field: np.ndarray, h: float, frame: Frame, shape: tuple,
                                     prefilter=False)
 
 
-def _partial(path: str) -> str:
-    """A temporary name beside ``path`` with the same suffix (libraries pick formats by it)."""
-    folder, name = os.path.split(path)
-    return os.path.join(folder, ".partial-" + name)
-
-
 def write_input_frames(result: Result) -> list[str]:
     """``input_frame_<i>.h5`` for every input that has its own raster; returns the paths."""
     import h5py
@@ -86,7 +80,7 @@ def write_input_frames(result: Result) -> list[str]:
         frame = result.frames[i]
         path = os.path.join(result.outdir, f"input_frame_{i}.h5")
         fields = {"V": 1.0, "average_mask": 0.0, f"deformed_mask_{i}": 0.0, f"mask_{i}": 0.0}
-        with h5py.File(_partial(path), "w") as f:
+        with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
             for name, cval in fields.items():
                 values = omega_to_raster(result[name], result.h, frame, shape, affine, cval)
                 f.create_dataset(name, data=values, compression="gzip", compression_opts=4,
@@ -99,7 +93,6 @@ def write_input_frames(result: Result) -> list[str]:
                 f"fields of {os.path.basename(result.path)} on input {i}'s own raster: voxel "
                 "index (x, y[, z]) sits at affine @ (index, 1); the average is placed by frame "
                 f"{i} (input {i}'s position and orientation), not deformed back")
-        os.replace(_partial(path), path)
         written.append(path)
     return written
 
@@ -121,8 +114,8 @@ def write_nifti(result: Result) -> list[str]:
         img.set_qform(affine, code=1)
         img.set_sform(affine, code=1)
         path = os.path.join(result.outdir, name)
-        nib.save(img, _partial(path))
-        os.replace(_partial(path), path)
+        with atomic_path(path) as tmp:
+            nib.save(img, tmp)
         return path
 
     written = []

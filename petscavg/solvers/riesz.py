@@ -11,10 +11,10 @@ from __future__ import annotations
 
 from petsc4py import PETSc
 
-from . import compat
-from .grid import Level
-from .options import default_option
-from .vstep import check_ksp
+from .. import compat
+from ..grid.level import Level
+from .checks import check_ksp
+from .defaults import solver_defaults
 
 
 class RieszMap:
@@ -40,15 +40,17 @@ class RieszMap:
         pc = ksp.getPC()
         pc.setType("mg")
         pc.setMGLevels(max(1, level.level - coarsest + 1))
-        # Galerkin coarse operators have no petsc4py setter: give them as a default option
-        default_option(self.prefix + "pc_mg_galerkin", "both")
-        # smoothers that do not depend on the partition (parallel SOR is block-local, and
-        # Chebyshev estimates eigenvalues from a random right-hand side), so that the descent
-        # directions are the same on any number of ranks: damped Jacobi
-        default_option(self.prefix + "mg_levels_ksp_type", "richardson")
-        default_option(self.prefix + "mg_levels_ksp_richardson_scale", "0.6")
-        default_option(self.prefix + "mg_levels_pc_type", "jacobi")
-        ksp.setFromOptions()
+        # Galerkin coarse operators have no petsc4py setter, and the smoothers of the levels
+        # exist only once PCMG is set up: defaults as options.  Smoothers that do not depend
+        # on the partition (parallel SOR is block-local, and Chebyshev estimates eigenvalues
+        # from a random right-hand side), so that the descent directions are the same on any
+        # number of ranks: damped Jacobi.
+        with solver_defaults(self.prefix, {"pc_mg_galerkin": "both",
+                                           "mg_levels_ksp_type": "richardson",
+                                           "mg_levels_ksp_richardson_scale": "0.6",
+                                           "mg_levels_pc_type": "jacobi"}):
+            ksp.setFromOptions()
+            ksp.setUp()
         self.ksp = ksp
         self._in = level.da.createGlobalVec()
         self._out = level.da.createGlobalVec()

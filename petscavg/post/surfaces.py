@@ -34,8 +34,9 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from .postprocess import Result
-from .shapes import Frame
+from .result import Result
+from ..inputs.placement import Frame
+from ..output.atomic import atomic_path, write_text
 
 log = logging.getLogger(__name__)
 
@@ -83,13 +84,6 @@ def enclosed_volume(points: np.ndarray, faces: np.ndarray) -> float:
 def surface_area(points: np.ndarray, faces: np.ndarray) -> float:
     a, b, c = (points[faces[:, k]] for k in range(3))
     return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
-
-
-def edge_counts(faces: np.ndarray) -> np.ndarray:
-    """How many triangles use each distinct edge (2 everywhere for a closed manifold surface)."""
-    edges = np.sort(np.asarray(faces)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
-    return counts
 
 
 def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -174,10 +168,8 @@ def _write_mesh(path: str, points: np.ndarray, faces: np.ndarray,
     kind = formats[os.path.splitext(path)[1]]
     mesh = meshio.Mesh(points, [("triangle", np.asarray(faces, dtype=np.int32))],
                        point_data=point_data or {})
-    folder, name = os.path.split(path)
-    partial = os.path.join(folder, ".partial-" + name)
-    meshio.write(partial, mesh, file_format=kind, **({"binary": True} if kind == "stl" else {}))
-    os.replace(partial, path)
+    with atomic_path(path) as tmp:
+        meshio.write(tmp, mesh, file_format=kind, **({"binary": True} if kind == "stl" else {}))
     return path
 
 
@@ -230,9 +222,7 @@ def write_surfaces(result: Result, picture: bool = True) -> list[str]:
             "max_abs_distance": float(np.max(np.abs(distance))),
         })
     path = os.path.join(result.outdir, "surfaces.json")
-    with open(path + ".partial", "w", encoding="utf-8") as f:
-        json.dump(summary, f, indent=1)
-    os.replace(path + ".partial", path)
+    write_text(path, json.dumps(summary, indent=1))
     written.append(path)
     if picture:
         written.append(_picture(result, average_mask, faces.shape[0]))

@@ -17,26 +17,8 @@ from typing import Callable, Optional
 import numpy as np
 from scipy import ndimage
 
-from .errors import UserError
-
-
-@dataclass
-class Frame:
-    """Affine map from Omega to the input's physical coordinates: y = offset + matrix @ x.
-
-    x and y are in (x, y[, z]) order.  ``units`` names the physical unit ("mm", "pixel", ...).
-    """
-
-    matrix: np.ndarray
-    offset: np.ndarray
-    units: str = "1"
-
-    @classmethod
-    def identity(cls, dim: int) -> "Frame":
-        return cls(np.eye(dim), np.zeros(dim), "1")
-
-    def to_physical(self, points: np.ndarray) -> np.ndarray:
-        return points @ self.matrix.T + self.offset
+from ..errors import UserError
+from .placement import Frame
 
 
 @dataclass

@@ -40,7 +40,10 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .postprocess import Result, run_on_root
+from ..errors import UserError
+from ..output.atomic import atomic_path
+from ..weights import parse_weights
+from .result import Result, run_on_root
 
 log = logging.getLogger(__name__)
 
@@ -171,10 +174,8 @@ def _title(fig, *pieces: str) -> None:
 
 
 def _save(fig, path: str) -> str:
-    folder, name = os.path.split(path)
-    partial = os.path.join(folder, ".partial-" + name)
-    fig.savefig(partial, format="png", dpi=_DPI, bbox_inches="tight")  # keeps legends below
-    os.replace(partial, path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=_DPI, bbox_inches="tight")  # keeps legends below
     return path
 
 
@@ -547,13 +548,11 @@ def _short_log_labels(ax, values: np.ndarray) -> None:
 
 
 def _weights(text: str, n: int) -> np.ndarray:
+    """The run's weights; 1/n each if the file's value does not fit (an old or edited file)."""
     try:
-        w = np.array([float(v) for v in str(text).split(",") if v.strip()])
-    except ValueError:
-        w = np.array([])
-    if w.size != n or not w.sum() > 0:
+        return np.array(parse_weights(text, n))
+    except UserError:
         return np.full(n, 1.0 / n)
-    return w / w.sum()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -22,10 +22,10 @@ from dataclasses import dataclass
 
 from petsc4py import PETSc
 
-from . import compat
-from .energy import LevelProblem
-from .errors import ConvergenceError
-from .options import default_option
+from .. import compat
+from ..model.energy import LevelProblem
+from ..errors import ConvergenceError
+from .defaults import solver_defaults
 from .riesz import RieszMap, RieszPC
 
 
@@ -64,7 +64,6 @@ class DeformationSolver:
         self.method = method
         self.steps = steps
         self.first_value: float | None = None  # shape energy where the last descent started
-        default_option(self.prefix + "tao_ls_type", "armijo")
         tao = PETSc.TAO().create(comm=lev.comm)
         tao.setOptionsPrefix(self.prefix)
         tao.setType("lmvm")
@@ -73,10 +72,12 @@ class DeformationSolver:
         tao.setTolerances(gatol=0.0, grtol=0.0, gttol=0.0)
         tao.setLMVMH0(riesz.matrix)
         tao.setMonitor(self._monitor)
-        tao.setFromOptions()
         x = lev.dav.createGlobalVec()
         tao.setSolution(x)
-        tao.setUp()
+        # Armijo backs off from the infinite energy of a fold (module docstring)
+        with solver_defaults(self.prefix, {"tao_ls_type": "armijo"}):
+            tao.setFromOptions()
+            tao.setUp()
         ksp = tao.getLMVMH0KSP()
         ksp.setType("preonly")
         pc = ksp.getPC()

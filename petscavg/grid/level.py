@@ -15,7 +15,7 @@ from typing import Optional
 import numpy as np
 from petsc4py import PETSc
 
-from .kernels.quadrature import corners, gauss_rule, q1_basis, reference_matrices
+from ..kernels.quadrature import corners, gauss_rule, q1_basis, reference_matrices
 
 
 def stencil_offsets(dim: int) -> np.ndarray:
@@ -25,7 +25,8 @@ def stencil_offsets(dim: int) -> np.ndarray:
 
 
 class Level:
-    """One grid level.  Collective on creation (``comm`` of the DMDA)."""
+    """One grid level; it owns ``da`` (given) and everything it builds on it
+    (:meth:`destroy`).  Collective on creation (``comm`` of the DMDA)."""
 
     def __init__(self, da: PETSc.DMDA, level: int):
         self.da = da
@@ -231,10 +232,11 @@ class Level:
         return arr if dof == 1 else arr.reshape(-1, dof)
 
     def destroy(self) -> None:
-        for obj in (self._mass, self._stiffness, self.dav):
+        """Destroy the level's DMDAs and matrices (the level owns its DMDAs).  Collective."""
+        for obj in (self._mass, self._stiffness, self.dav, self.da):
             if obj is not None:
                 obj.destroy()
-        self._mass = self._stiffness = None
+        self._mass = self._stiffness = self.dav = self.da = None
 
 
 def create_hierarchy(comm, dim: int, coarse: int, fine: int) -> list[Level]:

@@ -20,39 +20,13 @@ from __future__ import annotations
 import json
 import os
 
-os.environ.setdefault("H5PY_ALWAYS_USE_MPI", "1")  # Debian's h5py: load the MPI build
+import h5py
+import numpy as np
+from petsc4py import PETSc
 
-import h5py  # noqa: E402
-import numpy as np  # noqa: E402
-from petsc4py import PETSc  # noqa: E402
-
-from .grid import Level  # noqa: E402
-from .kernels import elasticity  # noqa: E402
-from .kernels.quadrature import q1_basis  # noqa: E402
-from .pushforward import deformed_mask  # noqa: E402
-
-
-def cell_diagnostics(level: Level, u: PETSc.Vec, omega_nodes: PETSc.Vec | None,
-                     material) -> dict:
-    """det, |D Phi|, |cof D Phi| (3D) and weighted W at the centre of each owned cell."""
-    d = level.dim
-    ug = level.ghosted(u, dof=d)
-    _, dn = q1_basis(np.full((1, d), 0.5))
-    dn = dn[0] / level.h  # (nc, d)
-    F = np.einsum("eci,cj->eij", ug[level.corner], dn) + np.eye(d)
-    det = np.linalg.det(F)
-    out = {"det": det, "length": np.linalg.norm(F, axis=(1, 2))}
-    if d == 3:
-        safe = np.where(np.abs(det) > 1e-300, det, 1e-300)
-        cof = safe[:, None, None] * np.linalg.inv(np.where(np.abs(det[:, None, None]) > 1e-300,
-                                                           F, np.eye(d))).swapaxes(1, 2)
-        out["area"] = np.linalg.norm(cof, axis=(1, 2))
-    W = elasticity.density(F, material)
-    if omega_nodes is not None:
-        og = level.ghosted(omega_nodes)
-        W = W * og[level.corner].mean(axis=1)
-    out["energy_density"] = np.where(np.isfinite(W), W, np.nan)
-    return out
+from ..grid.level import Level
+from ..model.diagnostics import LevelFields
+from .atomic import partial_name, write_text
 
 
 class LevelWriter:
@@ -62,7 +36,7 @@ class LevelWriter:
         self.level = level
         self.stem = path_stem
         self.h5_path = path_stem + ".h5"
-        self.tmp_path = self.h5_path + ".partial"
+        self.tmp_path = partial_name(self.h5_path)
         comm = level.comm.tompi4py()
         self.comm = comm
         self.file = h5py.File(self.tmp_path, "w", driver="mpio", comm=comm)
@@ -105,9 +79,7 @@ class LevelWriter:
         self.comm.Barrier()
         if self.comm.rank == 0:
             os.replace(self.tmp_path, self.h5_path)
-            with open(self.stem + ".xdmf.partial", "w") as f:
-                f.write(self.xdmf())
-            os.replace(self.stem + ".xdmf.partial", self.stem + ".xdmf")
+            write_text(self.stem + ".xdmf", self.xdmf())
         self.comm.Barrier()
 
     def xdmf(self) -> str:
@@ -172,10 +144,10 @@ def xdmf_document(grids: list[str], temporal: bool = False) -> str:
     return "\n".join(head + grids + tail)
 
 
-def write_level(path_stem: str, level: Level, V: PETSc.Vec, inputs: list, masks: list,
-                displacements: list, params, extra_attrs: dict | None = None) -> LevelWriter:
+def write_level(path_stem: str, fields: LevelFields, params,
+                extra_attrs: dict | None = None) -> LevelWriter:
     """All fields of one level; returns the (closed) writer.  Collective."""
-    material = (params.a1, params.a2, params.a3, params.p, params.q, params.r, params.s)
+    level = fields.level
     attrs = {
         "dimension": level.dim,
         "level": level.level,
@@ -183,7 +155,7 @@ def write_level(path_stem: str, level: Level, V: PETSc.Vec, inputs: list, masks:
         "origin": np.zeros(level.dim),
         "spacing": np.full(level.dim, level.h),
         "eps": params.eps_factor * level.h,
-        "n_shapes": len(inputs),
+        "n_shapes": len(fields.inputs),
         "parameters": json.dumps({k: v for k, v in params.as_dict().items()}, default=str),
     }
     for key, value in params.as_dict().items():
@@ -191,34 +163,18 @@ def write_level(path_stem: str, level: Level, V: PETSc.Vec, inputs: list, masks:
             attrs["param_" + key] = value
     attrs.update(extra_attrs or {})
     writer = LevelWriter(level, path_stem, attrs)
-    writer.node_field("V", V)
-    for i, (v, chi, u) in enumerate(zip(inputs, masks, displacements)):
+    writer.node_field("V", fields.V)
+    for i, (v, chi, u) in enumerate(zip(fields.inputs, fields.masks, fields.displacements)):
         writer.node_field(f"input_{i}", v)
         writer.node_field(f"mask_{i}", chi)
         writer.node_field(f"displacement_{i}", u, dof=level.dim)
-    pushed = [deformed_mask(level, u, chi) for chi, u in zip(masks, displacements)]
-    average = pushed[0].duplicate()
-    average.set(0.0)
-    for i, p in enumerate(pushed):
+    for i, p in enumerate(fields.deformed):
         writer.node_field(f"deformed_mask_{i}", p)
-        average.axpy(1.0 / len(pushed), p)
-    writer.node_field("average_mask", average)
-    for vec in pushed + [average]:
-        vec.destroy()
-    for i, (chi, u) in enumerate(zip(masks, displacements)):
-        omega = None
-        if not params.homogeneous:
-            omega = chi.copy()
-            omega.scale(1.0 - params.delta)
-            omega.shift(params.delta)
-        diag = cell_diagnostics(level, u, omega, material)
-        if omega is not None:
-            omega.destroy()
-        writer.cell_field(f"det_{i}", diag["det"])
-        writer.cell_field(f"length_{i}", diag["length"])
-        if "area" in diag:
-            writer.cell_field(f"area_{i}", diag["area"])
-        writer.cell_field(f"energy_density_{i}", diag["energy_density"])
+    writer.node_field("average_mask", fields.average)
+    for i, cells in enumerate(fields.cells):
+        for name in ("det", "length", "area", "energy_density"):
+            if name in cells:
+                writer.cell_field(f"{name}_{i}", cells[name])
     writer.close()
     return writer
 
@@ -235,24 +191,20 @@ class TimeSeries:
             os.makedirs(os.path.join(outdir, "monitor"), exist_ok=True)
         comm.Barrier()
 
-    def add(self, level: Level, V, inputs, masks, displacements, params, attrs) -> None:
+    def add(self, fields: LevelFields, params, attrs) -> None:
         k = len(self.grids)
         stem = os.path.join(self.outdir, "monitor", f"step_{k:04d}")
         attrs = dict(attrs or {}, step=k)
-        writer = write_level(stem, level, V, inputs, masks, displacements, params, attrs)
+        writer = write_level(stem, fields, params, attrs)
         self.grids.append(writer.grid_xml(time=k, h5_ref=f"monitor/step_{k:04d}.h5"))
         if self.comm.rank == 0:
-            path = os.path.join(self.outdir, "monitor.xdmf")
-            with open(path + ".partial", "w") as f:
-                f.write(xdmf_document(self.grids, temporal=True))
-            os.replace(path + ".partial", path)
+            write_text(os.path.join(self.outdir, "monitor.xdmf"),
+                       xdmf_document(self.grids, temporal=True))
         self.comm.Barrier()
 
 
 def write_summary(path: str, summary: dict, comm) -> None:
     """summary.json on rank 0 (written under a temporary name, then renamed)."""
     if comm.rank == 0:
-        with open(path + ".partial", "w") as f:
-            json.dump(summary, f, indent=1, default=float)
-        os.replace(path + ".partial", path)
+        write_text(path, json.dumps(summary, indent=1, default=float))
     comm.Barrier()

@@ -1,7 +1,7 @@
 """One common frame for all input shapes: moments, pre-alignment and placement in Omega = [0, 1]^d.
 
 Every input arrives in its own physical coordinates x (x, y[, z] order; see
-:mod:`petscavg.readers` for the conventions of each format).  A rigid *placement*
+:mod:`petscavg.inputs.readers` for the conventions of each format).  A rigid *placement*
 
     y = R (x - c) + t,        R proper (det R = +1),
 
@@ -26,7 +26,24 @@ from typing import Sequence
 import numpy as np
 from scipy import ndimage
 
-from .shapes import Frame
+@dataclass
+class Frame:
+    """Affine map from Omega to the input's physical coordinates: y = offset + matrix @ x.
+
+    x and y are in (x, y[, z]) order.  ``units`` names the physical unit ("mm", "pixel", ...).
+    """
+
+    matrix: np.ndarray
+    offset: np.ndarray
+    units: str = "1"
+
+    @classmethod
+    def identity(cls, dim: int) -> "Frame":
+        return cls(np.eye(dim), np.zeros(dim), "1")
+
+    def to_physical(self, points: np.ndarray) -> np.ndarray:
+        return points @ self.matrix.T + self.offset
+
 
 ALIGNMENTS = ("none", "centroid", "principal")
 

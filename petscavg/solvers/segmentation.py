@@ -18,11 +18,10 @@ alternates the two exact minimisations on one level, starting from v = 1, so E_A
 increases.  Only the input path is built: the v_i are segmented once per level and then held
 fixed (the coupling term gamma delta_{v_i} F of the joint model (4.3) is not included).
 
-:class:`GreyShape` is a grey-value input: a :class:`~petscavg.shapes.MaskShape` (Otsu's mask,
-so that the signed distance and everything built on it still work) that also keeps the
-scaled grey raster and answers ``phase_fields(level, eps)`` by segmenting it on the level.
+:func:`segmented_fields` gives the input phase fields of a grey input
+(:class:`~petscavg.inputs.grey.GreyShape`) on a level by segmenting its grey image there.
 
-Parameters (options, defaults in :data:`DEFAULTS`): ``-seg_alpha``, ``-seg_beta``, ``-seg_nu``,
+Parameters (options, defaults in the table of :mod:`petscavg.options`): ``-seg_alpha``, ``-seg_beta``, ``-seg_nu``,
 ``-seg_k``, ``-seg_iterations`` (maximum alternations), ``-seg_tol`` (stop when
 max |v - v_old| < tol); the KSP of both systems has the options prefix ``-seg_`` (default CG
 with Jacobi, which does not depend on the partition).
@@ -31,42 +30,21 @@ with Jacobi, which does not depend on the partition).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Optional
 
 import numpy as np
 from petsc4py import PETSc
-from scipy import ndimage
 
-from .errors import UserError
-from .grid import Level
-from .kernels.assembly import cell_values
-from .kernels.fem import gradient_norm2, weighted_stencil
-from .shapes import MaskShape
-from .vstep import check_ksp
+from ..errors import UserError
+from ..grid.level import Level
+from ..kernels.fem import cell_values, gradient_norm2, weighted_stencil
+from ..inputs.grey import GreyShape
+from ..profiling import event
+from .checks import check_ksp
 
 logger = logging.getLogger(__name__)
 
-# -log_view shows the segmentation's share of the "inputs" event of the multilevel driver
-EVENTS = {name: PETSc.Log.Event(f"petscavg:seg-{name}") for name in
-          ("assembly", "solve", "energy")}
-
-# Defaults for grey values in [0, 1] on Omega = [0, 1]^d with eps = h.  Only two ratios matter
-# for the minimiser.  sqrt(beta / alpha) = 0.03 is the length over which u is smoothed away
-# from edges (it suppresses pixel noise before the v-step sees |grad u|^2).  An edge of
-# contrast J whose gradient is spread over a width w is marked (v -> 0) when
-# 4 eps beta (J / w)^2 / nu >> 1, so beta / nu = 1 marks unit jumps blurred over a few cells on
-# every level from 2^4 to 2^8 cells, while the smoothed noise of a 10-20 % noisy image stays far
-# below the threshold.  alpha is of the paper's order (figure 3.1); the alternation converges
-# fast on coarse levels and creeps on fine noisy ones, hence the cap of 10 alternations.
-DEFAULTS = {
-    "alpha": 1e10,
-    "beta": 1e7,
-    "nu": 1e7,
-    "k": 0.0,
-    "iterations": 10,
-    "tol": 1e-3,
-}
 
 # width of the smooth threshold chi = (1 + tanh((u - t) / width)) / 2 of the segmented image,
 # in normalised grey units (a unit step gives chi within 1e-4 of 0 and 1 at u = 0 and 1)
@@ -75,27 +53,15 @@ CHI_WIDTH = 0.1
 
 @dataclass
 class SegmentationParameters:
-    """Weights of (4.1) and the alternation's limits.  Not collective."""
+    """Weights of (4.1) and the alternation's limits (options ``-seg_*``; defaults in the
+    options table of :mod:`petscavg.options`).  Not collective."""
 
-    alpha: float = DEFAULTS["alpha"]
-    beta: float = DEFAULTS["beta"]
-    nu: float = DEFAULTS["nu"]
-    k: float = DEFAULTS["k"]
-    iterations: int = DEFAULTS["iterations"]
-    tol: float = DEFAULTS["tol"]
-
-    @classmethod
-    def from_options(cls) -> "SegmentationParameters":
-        """``-seg_alpha`` ... ``-seg_tol`` from the options database (defaults above)."""
-        opts = PETSc.Options("seg_")
-        params = cls(alpha=opts.getReal("alpha", DEFAULTS["alpha"]),
-                     beta=opts.getReal("beta", DEFAULTS["beta"]),
-                     nu=opts.getReal("nu", DEFAULTS["nu"]),
-                     k=opts.getReal("k", DEFAULTS["k"]),
-                     iterations=opts.getInt("iterations", DEFAULTS["iterations"]),
-                     tol=opts.getReal("tol", DEFAULTS["tol"]))
-        params.validate()
-        return params
+    alpha: float
+    beta: float
+    nu: float
+    k: float
+    iterations: int
+    tol: float
 
     def validate(self) -> None:
         for name in ("alpha", "beta", "nu"):
@@ -117,18 +83,17 @@ class Segmentation:
 
     ::
 
-        with Segmentation(level, eps) as seg:
+        with Segmentation(level, eps, params) as seg:
             u, v = seg.run(u0)          # global vectors; the caller destroys them
 
     ``energies`` holds E_AT at the start and after every half-step, ``changes`` the
     max |v - v_old| of every alternation.
     """
 
-    def __init__(self, level: Level, eps: float,
-                 params: Optional[SegmentationParameters] = None):
+    def __init__(self, level: Level, eps: float, params: SegmentationParameters):
         self.level = level
         self.eps = float(eps)
-        self.params = params if params is not None else SegmentationParameters.from_options()
+        self.params = params
         self.params.validate()
         da = level.da
         self._lo = np.array([s for s, _ in level.ranges])
@@ -165,13 +130,13 @@ class Segmentation:
 
     def _assemble(self, mat: PETSc.Mat, mass_weight, stiff_weight) -> None:
         lev = self.level
-        EVENTS["assembly"].begin()
+        event("seg-assembly").begin()
         stencil = weighted_stencil(mass_weight, stiff_weight, lev.wq, lev.N, lev.dN,
                                    lev.cell_index, self._lo, self._shape)
         mat.zeroEntries()
         lev.add_stencil(mat, self._lo, self._shape, stencil)
         mat.assemble()
-        EVENTS["assembly"].end()
+        event("seg-assembly").end()
 
     # -----------------------------------------------------------------------------------------
     # the two linear systems
@@ -198,9 +163,9 @@ class Segmentation:
     def _solve(self, mat: PETSc.Mat, rhs: PETSc.Vec, x: PETSc.Vec, what: str) -> int:
         self.ksp.setOperators(mat)
         self.ksp.setInitialGuessNonzero(True)
-        EVENTS["solve"].begin()
+        event("seg-solve").begin()
         self.ksp.solve(rhs, x)
-        EVENTS["solve"].end()
+        event("seg-solve").end()
         return check_ksp(self.ksp, f"segmentation {what} (-seg_)")
 
     def solve_u(self, u0: PETSc.Vec, v: PETSc.Vec, u: PETSc.Vec) -> int:
@@ -245,9 +210,9 @@ class Segmentation:
 
     def energy(self, u: PETSc.Vec, v: PETSc.Vec, u0: PETSc.Vec) -> float:
         """E_AT[u, v] (4.1) for the image u0.  Collective."""
-        EVENTS["energy"].begin()
+        event("seg-energy").begin()
         total = float(sum(self.energy_terms(u, v, u0).values()))
-        EVENTS["energy"].end()
+        event("seg-energy").end()
         return total
 
     def gradient_u(self, u: PETSc.Vec, v: PETSc.Vec, u0: PETSc.Vec, out: PETSc.Vec) -> None:
@@ -306,69 +271,21 @@ class Segmentation:
             obj.destroy()
 
 
-# ---------------------------------------------------------------------------------------------
-# Grey-value inputs
-
-
-@dataclass
-class GreyShape(MaskShape):
-    """A grey-value input placed in Omega like a MaskShape.
-
-    ``grey`` lies on the raster of ``mask`` (same origin and spacing), scaled so that the
-    background is about 0 and the object about 1 (the reader uses the means of the two phases
-    of the thresholded image); ``mask`` is the image thresholded at ``threshold`` (in the
-    units of ``grey``; Otsu's by default), so ``signed_distance`` is that of the thresholded
-    object.  ``phase_fields`` segments the grey image on a level instead, with the parameters
-    ``segmentation`` (None: read from the options on every call).  Not collective, except
-    ``phase_fields``.
-    """
-
-    grey: Optional[np.ndarray] = None
-    threshold: float = 0.5
-    segmentation: Optional[SegmentationParameters] = None
-    _smoothed: dict = field(default_factory=dict, repr=False)
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.grey is None:
-            raise UserError(f"{self.name}: a grey shape needs its grey values")
-        self.grey = np.ascontiguousarray(self.grey, dtype=np.float64)
-        if self.grey.shape != self.mask.shape:
-            raise UserError(f"{self.name}: grey raster {self.grey.shape} and mask "
-                            f"{self.mask.shape} differ")
-
-    def grey_values(self, points: np.ndarray, spacing: float) -> np.ndarray:
-        """Grey values at ``points`` (m, d) of Omega, seen at node spacing ``spacing``.
-
-        On a grid coarser than the raster, the raster is first smoothed by a Gaussian of
-        sigma = (f - 1) / 2 raster nodes for the coarsening factor f (anti-aliasing, as the
-        reader does); beyond the raster the border values continue.
-        """
-        factor = spacing / self.spacing
-        sigma = round(max(0.0, (factor - 1.0) / 2.0), 6)
-        if sigma not in self._smoothed:
-            self._smoothed[sigma] = (ndimage.gaussian_filter(self.grey, sigma, mode="nearest",
-                                                             truncate=3.0)
-                                     if sigma > 0 else self.grey)
-        raster = self._smoothed[sigma]
-        idx = (np.asarray(points, dtype=float) - self.origin) / self.spacing
-        coords = idx[:, ::-1].T  # map_coordinates wants (z, y, x) order
-        return ndimage.map_coordinates(raster, coords, order=1, mode="nearest")
-
-    def phase_fields(self, level: Level, eps: float) -> tuple[PETSc.Vec, PETSc.Vec]:
-        """Global vectors (v, chi) on ``level``: v the Ambrosio-Tortorelli edge phase field of
-        the grey image, chi a smooth threshold of the segmented image u at ``threshold``.
-        Collective."""
-        u0 = level.da.createGlobalVec()
-        u0.setArray(self.grey_values(level.node_coordinates(), level.h))
-        with Segmentation(level, eps, self.segmentation) as seg:
-            u, v = seg.run(u0)
-            logger.info("%s: segmented on level %d in %d alternations (E_AT %.4e, "
-                        "max|dv| %.1e), min v %.3f", self.name, level.level, seg.alternations,
-                        seg.energies[-1], seg.changes[-1], v.min()[1])
-        chi = u.duplicate()
-        chi.setArray(0.5 * (1.0 + np.tanh((u.getArray(readonly=True) - self.threshold)
-                                          / CHI_WIDTH)))
-        u.destroy()
-        u0.destroy()
-        return v, chi
+def segmented_fields(level: Level, shape: GreyShape, eps: float,
+                     params: SegmentationParameters) -> tuple[PETSc.Vec, PETSc.Vec]:
+    """Global vectors (v, chi) of a grey input on ``level``: v the Ambrosio-Tortorelli edge
+    phase field of its grey image, chi a smooth threshold of the segmented image u at the
+    shape's ``threshold``.  Collective."""
+    u0 = level.da.createGlobalVec()
+    u0.setArray(shape.grey_values(level.node_coordinates(), level.h))
+    with Segmentation(level, eps, params) as seg:
+        u, v = seg.run(u0)
+        logger.info("%s: segmented on level %d in %d alternations (E_AT %.4e, "
+                    "max|dv| %.1e), min v %.3f", shape.name, level.level, seg.alternations,
+                    seg.energies[-1], seg.changes[-1], v.min()[1])
+    chi = u.duplicate()
+    chi.setArray(0.5 * (1.0 + np.tanh((u.getArray(readonly=True) - shape.threshold)
+                                      / CHI_WIDTH)))
+    u.destroy()
+    u0.destroy()
+    return v, chi

@@ -19,19 +19,20 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from petsc4py import PETSc
 
-from . import compat, output
+from .. import compat
+from ..output import fields as output
 from .deformation import DeformationSolver
-from .energy import LevelProblem
-from .grid import Level, create_hierarchy
-from .phasefield import destroy_all, input_fields
+from ..model.energy import LevelProblem
+from ..grid.level import Level, create_hierarchy
+from ..model.diagnostics import level_fields
+from ..model.phasefields import destroy_all, input_fields
+from ..profiling import event
 from .riesz import RieszMap
-from .vstep import PhaseFieldSolver
+from .phasefield import PhaseFieldSolver
+from .segmentation import segmented_fields
 
 log = logging.getLogger(__name__)
 
-# -log_view shows where the time goes, per half-step
-EVENTS = {name: PETSc.Log.Event(f"petscavg:{name}") for name in
-          ("inputs", "v-step", "phi-step", "energy", "output", "prolongation")}
 
 
 @dataclass
@@ -90,10 +91,12 @@ class Averager:
         self.levels_done: list[LevelSummary] = []
         self.result: dict = {}
         self.series: output.TimeSeries | None = None
+        self.levels: list[Level] = []
 
     def run(self, write: bool = True) -> dict:
         prm = self.params
         levels = create_hierarchy(self.comm, self.dim, prm.coarse_level, prm.level)
+        self.levels = levels
         V_prev = None
         u_prev: list = []
         t_start = time.perf_counter()
@@ -111,18 +114,19 @@ class Averager:
                     stems = [os.path.join(prm.outdir, f"average_level{level.level}")]
                     if finest:
                         stems.append(os.path.join(prm.outdir, "average"))
-                    EVENTS["output"].begin()
+                    event("output").begin()
+                    fields = level_fields(level, V, inputs, masks, us, prm)
                     for stem in stems:
-                        output.write_level(stem, level, V, inputs, masks, us, prm,
-                                           self._frame_attrs())
-                    EVENTS["output"].end()
+                        output.write_level(stem, fields, prm, self._frame_attrs())
+                    fields.destroy()
+                    event("output").end()
                 destroy_all(inputs + masks)
                 if finest:
                     self.result = {"V": V, "displacements": us, "level": level}
                     break
-                EVENTS["prolongation"].begin()
+                event("prolongation").begin()
                 V_prev, u_prev = self._prolongate(level, levels[k + 1], V, us)
-                EVENTS["prolongation"].end()
+                event("prolongation").end()
         finally:
             self.seconds = time.perf_counter() - t_start
         return self.summary()
@@ -159,10 +163,10 @@ class Averager:
         prm = self.params
         t_level = time.perf_counter()
         eps = prm.eps_factor * level.h
-        EVENTS["inputs"].begin()
-        inputs, masks = input_fields(level, self.shapes, eps)
+        event("inputs").begin()
+        inputs, masks = input_fields(level, self.shapes, eps, self._segment)
         problem = LevelProblem(level, prm, inputs, masks)
-        EVENTS["inputs"].end()
+        event("inputs").end()
         if V is None:
             V = level.da.createGlobalVec()
             V.set(1.0)
@@ -186,20 +190,20 @@ class Averager:
                 V.copy(V_old)
                 for u, uo in zip(us, u_old):
                     u.copy(uo)
-                EVENTS["v-step"].begin()
+                event("v-step").begin()
                 v_its = vsolver.solve(us, V)
-                EVENTS["v-step"].end()
+                event("v-step").end()
                 length = problem.length(V)
                 reports, after_v = [], []
-                EVENTS["phi-step"].begin()
+                event("phi-step").begin()
                 for i, u in enumerate(us):
                     report = descent.descend(i, u, V)
                     reports.append(report)
                     after_v.append(descent.first_value)
-                EVENTS["phi-step"].end()
-                EVENTS["energy"].begin()
+                event("phi-step").end()
+                event("energy").begin()
                 terms = [problem.shape_energy(i, u, V) for i, u in enumerate(us)]
-                EVENTS["energy"].end()
+                event("energy").end()
                 energy = problem.total(terms, length)
                 V_old.aypx(-1.0, V)
                 change = _rms(V_old, nodes)
@@ -219,7 +223,9 @@ class Averager:
                 self.history.append(record)
                 log.info(record.line())
                 if self.series is not None and it % prm.monitor_output == 0:
-                    self.series.add(level, V, inputs, masks, us, prm, self._frame_attrs())
+                    fields = level_fields(level, V, inputs, masks, us, prm)
+                    self.series.add(fields, prm, self._frame_attrs())
+                    fields.destroy()
                 quiet = quiet + 1 if change < prm.threshold else 0
                 if quiet >= 2:  # twice in a row: a single slow alternation is not convergence
                     converged = True
@@ -251,8 +257,16 @@ class Averager:
             "parameters": self.params.as_dict(),
         }
 
+    def _segment(self, level: Level, shape, eps: float):
+        """Input phase fields of a grey input: its segmentation on the level."""
+        return segmented_fields(level, shape, eps, self.params.segmentation())
+
     def destroy(self) -> None:
+        """Destroy the result and the grid hierarchy.  Collective."""
         if self.result:
             self.result["V"].destroy()
             destroy_all(self.result["displacements"])
             self.result = {}
+        for level in self.levels:
+            level.destroy()
+        self.levels = []

@@ -14,8 +14,8 @@ import numpy as np
 from petsc4py import PETSc
 
 from .composition import BoxGather
-from .grid import Level
-from .kernels.interpolation import pullback_inverse
+from ..grid.level import Level
+from ..kernels.interpolation import pullback_inverse
 
 
 def deformed_mask(level: Level, u: PETSc.Vec, chi: PETSc.Vec) -> PETSc.Vec:

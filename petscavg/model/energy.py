@@ -24,8 +24,9 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from .composition import BoxGather
-from .grid import Level
-from .kernels import assembly
+from ..grid.level import Level
+from ..kernels import assembly
+from ..kernels.fem import cell_values
 
 
 @dataclass
@@ -67,13 +68,13 @@ class LevelProblem:
         self.weights = np.asarray(params.weights_for(self.n_shapes))
         self.va, self.vb, self.omega = [], [], []
         for v_i, chi_i in zip(input_fields, mask_fields):
-            vq = assembly.cell_values(level.ghosted(v_i), level.corner, level.N)
+            vq = cell_values(level.ghosted(v_i), level.corner, level.N)
             self.va.append((1.0 - vq) ** 2)
             self.vb.append(vq**2)
             if params.homogeneous:
                 self.omega.append(np.ones_like(vq))
             else:
-                cq = assembly.cell_values(level.ghosted(chi_i), level.corner, level.N)
+                cq = cell_values(level.ghosted(chi_i), level.corner, level.N)
                 self.omega.append((1.0 - params.delta) * cq + params.delta)
         self.gathers = [BoxGather(level) for _ in range(self.n_shapes)]
         mu, eps = params.mu, self.eps

@@ -14,7 +14,7 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from .grid import Level
+from ..grid.level import Level
 
 
 class BoxGather:

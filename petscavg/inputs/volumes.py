@@ -1,0 +1,102 @@
+"""3D volumes (and 2D arrays) as sources: NIfTI through nibabel (world coordinates from the
+affine, RAS+ after ``as_closest_canonical``), ``.npy``/``.npz`` and HDF5 arrays (voxel units).
+Volumes are label maps, or grey volumes thresholded like images.  Not collective.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+
+from ..errors import UserError
+from .paths import one_line, file_suffix
+from .sources import Source, own_raster, raster_source, reversal, select_labels, threshold_intensity
+
+
+def read_nifti(path: str, labels: Optional[np.ndarray], threshold: Optional[float],
+                components: int) -> Source:
+    import nibabel as nib
+
+    try:
+        img = nib.squeeze_image(nib.load(path))
+        if len(img.shape) != 3:
+            raise UserError(f"{path}: a NIfTI volume must be 3D, this one has shape {img.shape}")
+        img = nib.as_closest_canonical(img)
+        values = np.asanyarray(img.dataobj)
+        unit = img.header.get_xyzt_units()[0]
+    except UserError:
+        raise
+    except MemoryError:
+        raise
+    except Exception as err:  # nibabel raises many types for a damaged file
+        raise UserError(f"{path}: cannot read the NIfTI file ({one_line(err)})") from None
+    units = unit if unit and unit != "unknown" else "mm"
+    mask, what = _volume_mask(path, values, labels, threshold)
+    source = raster_source(path, mask, img.affine[:3, :3], img.affine[:3, 3], units,
+                            components, what)
+    # nibabel's array is indexed (i, j, k): its C-order (z, y, x) shape is the reverse
+    return own_raster(source, img.shape[::-1], img.affine)
+
+
+def _volume_mask(path: str, values: np.ndarray, labels: Optional[np.ndarray],
+                 threshold: Optional[float]) -> tuple[np.ndarray, str]:
+    if not (np.issubdtype(values.dtype, np.number) or values.dtype == bool):
+        raise UserError(f"{path}: the array holds {values.dtype} values, not numbers")
+    if threshold is not None:
+        return threshold_intensity(path, values.astype(float), threshold, border_rule=False), \
+            "thresholding"
+    return select_labels(path, values, labels), "label selection"
+
+
+def read_array(path: str, key: Optional[str], labels: Optional[np.ndarray],
+                threshold: Optional[float], components: int, dim: Optional[int]) -> Source:
+    shown = f"{path}:{key}" if key else path
+    suffix = file_suffix(path)
+    try:
+        if suffix == ".npy":
+            values = np.load(path, allow_pickle=False)
+        elif suffix == ".npz":
+            with np.load(path, allow_pickle=False) as archive:
+                names = list(archive.files)
+                if not names:
+                    raise UserError(f"{path}: the archive holds no array")
+                if key is not None and key not in names:
+                    raise UserError(f"{shown}: no array '{key}' (arrays: {', '.join(names)})")
+                values = archive[key if key is not None else names[0]]
+        else:
+            values = _read_hdf5(path, key)
+    except UserError:
+        raise
+    except MemoryError:
+        raise
+    except Exception as err:
+        raise UserError(f"{shown}: cannot read the array ({one_line(err)})") from None
+    values = np.asarray(values)
+    if dim is not None and values.ndim > dim:
+        squeezed = np.squeeze(values)
+        if squeezed.ndim == dim:
+            values = squeezed
+    if values.ndim not in (2, 3):
+        raise UserError(f"{shown}: an array must be 2D or 3D, this one has shape {values.shape}")
+    mask, what = _volume_mask(shown, values, labels, threshold)
+    source = raster_source(shown, mask, reversal(values.ndim), np.zeros(values.ndim), "voxel",
+                            components, what)
+    return own_raster(source, values.shape, np.eye(values.ndim + 1))
+
+
+def _read_hdf5(path: str, key: Optional[str]) -> np.ndarray:
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        if key is None:
+            found: list[str] = []
+            f.visititems(lambda name, obj: found.append(name)
+                         if isinstance(obj, h5py.Dataset) and not found else None)
+            if not found:
+                raise UserError(f"{path}: the HDF5 file holds no dataset")
+            key = found[0]
+        obj = f.get(key)
+        if not isinstance(obj, h5py.Dataset):
+            raise UserError(f"{path}:{key}: no such dataset in the HDF5 file")
+        return obj[()]
