@@ -1,6 +1,8 @@
 """The command-line program, run as a user runs it (a subprocess, 1 and 2 ranks)."""
 
+import glob
 import json
+import os
 import xml.etree.ElementTree as ET
 
 import h5py
@@ -9,7 +11,26 @@ import pytest
 
 from problems import bend_angle, run_cli
 
+from petscavg.output.atomic import PARTIAL_PREFIX, partial_name
+
 SMALL = ["-level", "5", "-coarse_level", "4", "-max_it", "6", "-figures", "0"]
+
+
+def leftover_partials(folder) -> list:
+    """Files or folders under ``folder`` (recursively) still carrying the temporary name of
+    an unfinished write (petscavg.output.atomic)."""
+    return sorted(str(p) for p in folder.rglob(PARTIAL_PREFIX + "*"))
+
+
+def test_partial_names_are_what_the_check_looks_for(tmp_path):
+    """leftover_partials finds the writers' temporary names, also in subfolders."""
+    (tmp_path / "sub").mkdir()
+    assert leftover_partials(tmp_path) == []
+    for name in ("average.h5", "sub/step_0000.h5"):
+        with open(partial_name(str(tmp_path / name)), "w"):
+            pass
+    assert leftover_partials(tmp_path) == [str(tmp_path / ".partial-average.h5"),
+                                           str(tmp_path / "sub" / ".partial-step_0000.h5")]
 
 
 @pytest.mark.parametrize("ranks", [1, 2])
@@ -58,7 +79,7 @@ def test_output_contract(small_runs):
     assert "L5 it   1" in result.stdout  # one progress line per alternation
     for stem in ("average", "average_level4", "average_level5"):
         assert (outdir / f"{stem}.h5").exists() and (outdir / f"{stem}.xdmf").exists()
-    assert not list(outdir.glob("*.partial"))
+    assert leftover_partials(outdir) == []
     with h5py.File(outdir / "average.h5", "r") as f:
         n = 33
         assert f["V"].shape == (n, n)
@@ -142,6 +163,7 @@ def test_bad_input_files(tmp_path, ranks):
         assert len(lines) == ranks and all(culprit in ln for ln in lines), (name, lines)
         assert "Traceback" not in result.stderr
         assert not out.exists() or not (out / "summary.json").exists()
+        assert not out.exists() or leftover_partials(out) == []
 
 
 def test_monitor_time_series(tmp_path):
@@ -150,6 +172,7 @@ def test_monitor_time_series(tmp_path):
     result = run_cli(["-outdir", str(out), "-level", "5", "-max_it", "4", "-monitor_output", "2",
                       "-figures", "0"], ranks=2)
     assert result.returncode == 0, result.stderr
+    assert leftover_partials(out) == []
     root = ET.parse(out / "monitor.xdmf").getroot()
     series = root.find(".//Grid[@CollectionType='Temporal']")
     steps = series.findall("Grid")
@@ -160,3 +183,58 @@ def test_monitor_time_series(tmp_path):
         assert ref == f"monitor/step_{k:04d}.h5"
         with h5py.File(out / ref, "r") as f:
             assert f.attrs["step"] == k and f["V"].shape[0] == (17 if k < 2 else 33)
+
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+OPTIONS_FILES = sorted(glob.glob(os.path.join(REPO, "inputs", "*.opts")))
+
+
+def read_options_file(path: str) -> dict:
+    """The options of an options file: name -> value (text), comments and blank lines left out."""
+    out = {}
+    with open(path, encoding="utf-8") as f:
+        for line in f:
+            line = line.split("#", 1)[0].strip()
+            if line:
+                name, _, value = line.partition(" ")
+                out[name.lstrip("-")] = value.strip()
+    return out
+
+
+def _as_parameter(text: str, like):
+    """An option's text as a value of the type of ``like`` (a value of summary.json)."""
+    if isinstance(like, bool):
+        return text.lower() not in ("0", "false", "no", "off")
+    if isinstance(like, int):
+        return int(float(text))
+    return type(like)(text)
+
+
+def test_there_are_options_files():
+    assert len(OPTIONS_FILES) >= 5, OPTIONS_FILES
+
+
+@pytest.mark.parametrize("path", OPTIONS_FILES, ids=os.path.basename)
+def test_options_file_runs(tmp_path, path):
+    """Every options file of inputs/ runs at a small level: options given after
+    -options_file win over the file's (PETSc reads the command line in order), the file's
+    other options reach the run's parameters, and the run writes a complete summary."""
+    given = read_options_file(path)
+    three_d = "cylinder" in given.get("shapes", "")
+    small = {"level": "4" if three_d else "5", "coarse_level": "3" if three_d else "4",
+             "max_it": "3", "figures": "0"}
+    outdir = tmp_path / "out"
+    args = ["-options_file", path]
+    for name, value in small.items():
+        args += [f"-{name}", value]
+    result = run_cli([*args, "-outdir", str(outdir)], timeout=300)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
+    summary = json.loads((outdir / "summary.json").read_text())
+    assert summary["complete"]
+    assert summary["case"] == given.get("case", os.path.splitext(os.path.basename(path))[0])
+    assert [lv["level"] for lv in summary["levels"]] == list(
+        range(int(small["coarse_level"]), int(small["level"]) + 1))
+    params = summary["parameters"]
+    for name, text in {**given, **small}.items():
+        assert params[name] == _as_parameter(text, params[name]), (name, params[name], text)
+    assert leftover_partials(outdir) == []

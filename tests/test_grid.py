@@ -37,7 +37,21 @@ def test_mass_and_stiffness(dim):
     kx = x.duplicate()
     lev.stiffness().mult(x, kx)
     assert abs(x.dot(kx) - 1.0) < 1e-12  # int |grad x|^2 = 1
-    assert abs(lev.wq.sum() * lev.num_cells - np.prod(lev.cell_shape) * lev.h**dim) < 1e-14
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim, exact", [(2, 1.0 / 6.0), (3, 1.0 / 12.0)])
+def test_gauss_rule_integrates_a_cubic_monomial(dim, exact):
+    """The level's Gauss rule on the owned cells, summed over the ranks: int x^2 y (z) over
+    Omega = 1/6 (1/12), exact for the 2-point rule (degree 3 per direction).  Wrong points,
+    weights, cell origins or a cell counted twice or never would change the sum."""
+    lev = create_hierarchy(PETSc.COMM_WORLD, dim, 3, 3)[0]
+    points = lev.x0[:, None, :] + lev.xq[None, :, :]  # (ncell, nq, d)
+    integrand = points[..., 0] ** 2 * np.prod(points[..., 1:], axis=-1)
+    local = float(np.sum(lev.wq[None, :] * integrand))
+    total = lev.comm.tompi4py().allreduce(local)
+    assert abs(total - exact) < 1e-14, (total, exact)
+    lev.destroy()
 
 
 @pytest.mark.mpi

@@ -132,8 +132,6 @@ def test_input_frame_2d_matches_the_images(image_run):
     out, _ = image_run
     for i, mask in enumerate(image_masks()):
         with h5py.File(out / f"input_frame_{i}.h5", "r") as f:
-            assert f.attrs["units"] == "pixel"
-            assert np.allclose(f.attrs["affine"], np.eye(3))
             own = f[f"mask_{i}"][()]
             V = f["V"][()]
             average = f["average_mask"][()]
@@ -144,7 +142,11 @@ def test_input_frame_2d_matches_the_images(image_run):
         iou = np.sum((own > 0.5) & mask) / np.sum((own > 0.5) | mask)
         assert iou > 0.9, iou
         assert 0.0 <= V.min() and V.max() <= 1.0 + 1e-6
-        assert 0.3 * mask.sum() < np.sum(average > 0.5) < 3.0 * mask.sum()
+        # the average object's area (pixels of this raster) lies between the inputs' areas
+        # (both images have the same pixel size), within 10 %
+        areas = [m.sum() for m in image_masks()]
+        area = np.sum(average > 0.5)
+        assert 0.9 * min(areas) <= area <= 1.1 * max(areas), (area, areas)
 
 
 def test_postprocess_two_ranks(image_run):
@@ -342,7 +344,23 @@ def test_isometry_range():
     assert lo < 1.0 < hi
 
 
+def _raster_centroid(mask: np.ndarray, affine: np.ndarray) -> np.ndarray:
+    """Physical centroid of a C-order raster mask whose index (x, y[, z]) sits at
+    affine @ (index, 1)."""
+    d = mask.ndim
+    index = np.argwhere(mask)[:, ::-1].mean(axis=0)
+    return affine[:d, :d] @ index + affine[:d, d]
+
+
+def _placed_centroid(shape) -> np.ndarray:
+    """Physical centroid of a returned mask, through its frame."""
+    omega = np.argwhere(shape.mask)[:, ::-1] * shape.spacing + shape.origin
+    return shape.frame.to_physical(omega).mean(axis=0)
+
+
 def test_readers_record_the_input_raster(tmp_path):
+    """input_shape and input_affine describe the input's own raster: the object's centroid
+    on it, mapped by input_affine, is where the placed mask's frame puts the object."""
     import nibabel as nib
     from PIL import Image
 
@@ -352,16 +370,23 @@ def test_readers_record_the_input_raster(tmp_path):
     Image.fromarray((image * 255).astype(np.uint8)).save(tmp_path / "blob.png")
     volume = np.zeros((12, 10, 8), dtype=np.uint8)  # C order (z, y, x)
     volume[3:9, 2:7, 2:6] = 1
+    volume[3:5, 2:4, 2:4] = 0  # no symmetry: a flipped axis moves the centroid
     np.save(tmp_path / "box.npy", volume)
     affine = np.diag([-2.0, 1.5, 3.0, 1.0])
     affine[:3, 3] = [5.0, -4.0, 2.0]
     nib.save(nib.Nifti1Image(volume.T.copy(), affine), tmp_path / "box.nii.gz")  # (i, j, k)
-    png, = read_shapes([str(tmp_path / "blob.png")], resolution=17)
-    assert png.input_shape == image.shape and np.array_equal(png.input_affine, np.eye(3))
-    npy, = read_shapes([str(tmp_path / "box.npy")], resolution=17)
-    assert npy.input_shape == volume.shape and np.array_equal(npy.input_affine, np.eye(4))
-    nii, = read_shapes([str(tmp_path / "box.nii.gz")], resolution=17)
+    png, = read_shapes([str(tmp_path / "blob.png")], resolution=33)
+    npy, = read_shapes([str(tmp_path / "box.npy")], resolution=33)
+    nii, = read_shapes([str(tmp_path / "box.nii.gz")], resolution=33)
     canonical = nib.as_closest_canonical(nib.load(tmp_path / "box.nii.gz"))
+    assert png.input_shape == image.shape and npy.input_shape == volume.shape
     assert nii.input_shape == canonical.shape[::-1]
     assert np.allclose(nii.input_affine, canonical.affine)
     assert np.all(np.diag(nii.input_affine)[:3] > 0)  # RAS+: the flipped x axis is undone
+    own = np.asanyarray(canonical.dataobj).T > 0  # C order (k, j, i)
+    for shape, raster in ((png, image), (npy, volume > 0), (nii, own)):
+        assert raster.shape == shape.input_shape
+        expected = _raster_centroid(raster, shape.input_affine)
+        node = shape.spacing * abs(np.linalg.det(shape.frame.matrix)) ** (1.0 / shape.dim)
+        error = np.linalg.norm(_placed_centroid(shape) - expected)
+        assert error < 0.25 * node, (shape.name, error, node)

@@ -17,6 +17,7 @@ import nibabel as nib
 import numpy as np
 import pytest
 from PIL import Image
+from scipy import ndimage
 from scipy.spatial import ConvexHull
 
 from petscavg.errors import UserError
@@ -153,20 +154,54 @@ def test_polarity_colour_and_alpha(tmp_path):
         assert abs(physical_measure(s) - np.pi * radius**2) < tolerance
 
 
+TWO_DISCS = (((120.0, 150.0), 60.0), ((345.0, 150.0), 60.0))  # ((x, y), radius), pixels
+
+
+def two_discs_image(dim_value):
+    """(300, 480) image: a dim disc (value ``dim_value``) and a bright one (255) on black."""
+    image = np.zeros((300, 480), np.uint8)
+    for (centre, radius), value in zip(TWO_DISCS, (dim_value, 255)):
+        image[disc_image(image.shape, centre, radius, 1, 0).astype(bool)] = value
+    return image
+
+
+def known_discs_mask(shape, discs):
+    """The discs evaluated at the nodes of a returned mask, through its frame: node
+    mask[j, i] sits at w = spacing * (i, j) in Omega, at frame.to_physical(w) in the image."""
+    rows, cols = np.indices(shape.mask.shape)
+    omega = np.stack([cols.ravel(), rows.ravel()], axis=1) * shape.spacing + shape.origin
+    physical = shape.frame.to_physical(omega)
+    inside = np.zeros(len(physical), bool)
+    for centre, radius in discs:
+        inside |= np.linalg.norm(physical - np.asarray(centre), axis=1) <= radius
+    return inside.reshape(shape.mask.shape)
+
+
 def test_grey_threshold_and_otsu(tmp_path):
-    """Explicit thresholds pick phases by normalised intensity; Otsu separates the background."""
-    image = np.zeros((100, 160), np.uint8)
-    image[disc_image((100, 160), (40, 50), 20, 1, 0).astype(bool)] = 90  # dim disc
-    image[disc_image((100, 160), (115, 50), 20, 1, 0).astype(bool)] = 255  # bright disc
+    """Explicit thresholds pick phases by normalised intensity; Otsu's threshold separates the
+    background from both discs when that split has the larger between-class variance, and
+    only the bright disc when the dim one is close to the background."""
     path = tmp_path / "grey.png"
-    Image.fromarray(image).save(path)
+    Image.fromarray(two_discs_image(150)).save(path)
     both = read_shapes([str(path)], resolution=65, threshold=0.2, align="none")[0]
-    bright = read_shapes([str(path)], resolution=65, threshold=0.5, align="none")[0]
-    assert physical_measure(both) == pytest.approx(2 * np.pi * 400, rel=0.08)
-    assert physical_measure(bright) == pytest.approx(np.pi * 400, rel=0.08)
-    assert mask_centroid_physical(bright) == pytest.approx([115, 50], abs=1.0)
+    bright = read_shapes([str(path)], resolution=65, threshold=0.7, align="none")[0]
+    area = np.pi * TWO_DISCS[0][1] ** 2
+    assert physical_measure(both) == pytest.approx(2 * area, rel=0.08)
+    assert physical_measure(bright) == pytest.approx(area, rel=0.08)
+    assert mask_centroid_physical(bright) == pytest.approx(TWO_DISCS[1][0], abs=1.0)
     otsu = read_shapes([str(path)], resolution=65)[0]
-    assert otsu.mask.sum() > 0
+    _, components = ndimage.label(otsu.mask)
+    assert components == 2
+    score = iou(otsu.mask, known_discs_mask(otsu, TWO_DISCS))
+    assert score >= 0.99, score
+    # grey 90 of 255: {0, 90} against {255} separates the classes better (Otsu's criterion
+    # w0 w1 (m1 - m0)^2 is 4420 against 3934 for {0} against {90, 255})
+    Image.fromarray(two_discs_image(90)).save(path)
+    otsu = read_shapes([str(path)], resolution=65)[0]
+    _, components = ndimage.label(otsu.mask)
+    assert components == 1
+    score = iou(otsu.mask, known_discs_mask(otsu, TWO_DISCS[1:]))
+    assert score >= 0.99, score
 
 
 def test_image_convention_unflipped(tmp_path):
@@ -518,7 +553,6 @@ def test_data_kits19_kidney():
     assert kidney.frame.units == "mm" and kidney.mask.shape == (65, 65, 65)
     img = nib.load(path)
     seg = np.asanyarray(img.dataobj) == 1
-    from scipy import ndimage
     (box,) = ndimage.find_objects(seg.astype(np.uint8))
     labelled, n = ndimage.label(seg[box], structure=np.ones((3, 3, 3)))
     sizes = np.bincount(labelled.ravel())[1:]

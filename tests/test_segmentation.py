@@ -23,11 +23,11 @@ from petscavg.kernels.fem import gradient_norm2, weighted_stencil
 from petscavg.model.phasefields import destroy_all, input_fields
 from petscavg.inputs.readers import read_shapes
 from petscavg.inputs.grey import GreyShape
+from petscavg.inputs.shapes import MaskShape
 from petscavg.options import Parameters, read_parameters
 from petscavg.solvers.segmentation import Segmentation, segmented_fields
 
 DEFAULTS = Parameters().segmentation()
-from petscavg.inputs.shapes import MaskShape
 
 RADIUS = 0.3
 CENTRE = np.array([0.5, 0.5])
@@ -305,6 +305,8 @@ def test_disc_edge_phase_field():
 def test_same_result_on_any_partition():
     """The segmentation on the world communicator (partitioned) equals the serial one on each
     rank: energies, norms and alternation counts to 1e-8."""
+    if PETSc.COMM_WORLD.getSize() == 1:
+        pytest.skip("one rank: the world communicator is not partitioned (the MPI pass runs it)")
     shape = disc_shape(65)
     results = []
     for comm in (PETSc.COMM_WORLD, PETSc.COMM_SELF):
@@ -345,8 +347,8 @@ def _write_ellipse(path, dark_object: bool = False, seed: int = 3):
 
 def test_read_shapes_grey(tmp_path):
     """read_shapes(grey=True) gives a GreyShape: same mask as the thresholding reader, grey
-    values about 1 in the object and 0 outside (also for a dark object), a working
-    signed distance, and phase_fields on a level (also through input_fields)."""
+    values about 1 in the object and 0 outside (also for a dark object), a working signed
+    distance, and an Ambrosio-Tortorelli edge on a level that follows the ellipse."""
     path = str(tmp_path / "ellipse.png")
     dark = str(tmp_path / "dark.png")
     _write_ellipse(path)
@@ -365,8 +367,6 @@ def test_read_shapes_grey(tmp_path):
 
     lev = make_level(2, 6, PETSc.COMM_SELF)
     v, chi = segmented_fields(lev, grey, lev.h, DEFAULTS)
-    vs, chis = input_fields(
-        lev, [grey], lev.h, lambda lv, sh, eps: segmented_fields(lv, sh, eps, DEFAULTS))
     sdf = grey.signed_distance(lev.node_coordinates())
     va, ca = v.getArray(), chi.getArray()
     far = np.abs(sdf) > 8 * lev.h
@@ -374,20 +374,62 @@ def test_read_shapes_grey(tmp_path):
           f"chi agrees with the mask at {np.mean((ca > 0.5) == (sdf < 0)):.4f} of the nodes")
     assert va.min() < 0.1 and va[far].min() > 0.9
     assert np.mean((ca > 0.5) == (sdf < 0)) > 0.99
-    assert np.allclose(vs[0].getArray(), va) and np.allclose(chis[0].getArray(), ca)
-    destroy_all([v, chi] + vs + chis)
+    destroy_all([v, chi])
+    lev.destroy()
+
+
+def _max_difference(a: PETSc.Vec, b: PETSc.Vec) -> float:
+    diff = a.copy()
+    diff.axpy(-1.0, b)
+    value = diff.norm(PETSc.NormType.INFINITY)
+    diff.destroy()
+    return value
+
+
+@pytest.mark.mpi
+def test_input_fields_segments_grey_shapes_only():
+    """input_fields hands a GreyShape to the segmentation callback and a MaskShape to the
+    profiles of its signed distance: for a blurred disc the grey fields are those of
+    segmented_fields and differ from the thresholded mask's; without a callback a grey shape
+    is an error."""
+    lev = make_level(2, 5)
+    grey = disc_shape(129, blur=4.0 / 128, noise=0.05)
+    mask = MaskShape(name="thresholded", mask=grey.mask, origin=grey.origin,
+                     spacing=grey.spacing)
+    calls = []
+
+    def segment(level, shape, eps):
+        calls.append(shape.name)
+        return segmented_fields(level, shape, eps, DEFAULTS)
+
+    (v_grey, v_mask), (chi_grey, chi_mask) = input_fields(lev, [grey, mask], lev.h, segment)
+    assert calls == ["disc"]  # the mask is not segmented
+    v_ref, chi_ref = segmented_fields(lev, grey, lev.h, DEFAULTS)
+    (v_plain,), (chi_plain,) = input_fields(lev, [mask], lev.h)
+    assert _max_difference(v_grey, v_ref) < 1e-12
+    assert _max_difference(chi_grey, chi_ref) < 1e-12
+    assert _max_difference(v_mask, v_plain) == 0.0
+    assert _max_difference(chi_mask, chi_plain) == 0.0
+    # the blurred edge: the segmentation's v and chi are not the thresholded mask's profiles
+    dv, dchi = _max_difference(v_grey, v_plain), _max_difference(chi_grey, chi_plain)
+    print(f"\nmax |v_grey - v_mask| {dv:.3f}, max |chi_grey - chi_mask| {dchi:.3f}")
+    assert dv > 0.1 and dchi > 0.1
+    with pytest.raises(ValueError, match="disc: a grey input needs a segmentation"):
+        input_fields(lev, [grey], lev.h)
+    destroy_all([v_grey, v_mask, chi_grey, chi_mask, v_ref, chi_ref, v_plain, chi_plain])
     lev.destroy()
 
 
 def test_segmentation_options():
-    """-seg_alpha ... -seg_tol are read from the options database into the segmentation's
-    parameters (other values keep the table's defaults); nonsense is a UserError."""
+    """Every -seg_* option reaches the segmentation's parameters; nonsense is a UserError."""
+    given = {"seg_alpha": 3.5e9, "seg_beta": 2.5e5, "seg_nu": 7.25e6, "seg_k": 1.5e-3,
+             "seg_iterations": 3, "seg_tol": 2.5e-4}
     opts = PETSc.Options()
-    opts["seg_beta"] = "2e5"
-    opts["seg_iterations"] = "3"
+    for name, value in given.items():
+        opts[name] = str(value)
     params = read_parameters().segmentation()
-    assert params.beta == 2e5 and params.iterations == 3
-    assert params.alpha == DEFAULTS.alpha and params.beta != DEFAULTS.beta
+    assert params.as_dict() == {name[len("seg_"):]: value for name, value in given.items()}
+    assert isinstance(params.iterations, int)
     opts["seg_nu"] = "-1"
     with pytest.raises(UserError, match="seg_nu"):
         read_parameters().validate()

@@ -13,36 +13,72 @@ from petscavg.solvers.phasefield import PhaseFieldSolver
 from problems import small_problem, smooth_displacement
 
 
+def _direction(lev, trial: int) -> PETSc.Vec:
+    """A direction with smooth and grid-scale parts, a function of the node coordinates (the
+    same on any number of ranks)."""
+    x = lev.node_coordinates()
+    d = lev.dim
+    rough = np.sin(x @ (12.9898 * (trial + 1) * np.array([3.0, 7.0, 11.0])[:d]))
+    smooth = np.cos(np.pi * (trial + 1) * (x @ np.array([1.0, 2.0, 3.0])[:d]))
+    vec = lev.da.createGlobalVec()
+    vec.setArray(0.5 * rough + smooth)
+    return vec
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize("dim", [2, 3])
 def test_vstep_is_the_minimiser(dim):
-    """After the solve the V-derivative of the discrete energy vanishes in every direction."""
+    """After the solve the V-derivative of the discrete energy vanishes in every direction.
+
+    gamma and mu are chosen so that the mismatch and the length term both carry a good share
+    (checked: 20-80 %) of the curvature of the energy in V.  With the defaults (gamma 1e7,
+    mu 1e-2) the length term is 1e-9 of it, and a length term 10 % wrong in the v-system went
+    unseen; with these weights, 1 % wrong (the system's length matrix scaled by 1.01, the
+    energy left alone) gives |slope| / curvature of 5e-7 to 7e-5, against 1e-12 here.
+    """
     level = 5 if dim == 2 else 4
-    problem, lev, _ = small_problem(dim, level)
+    problem, lev, params = small_problem(dim, level, gamma=3.0, mu=1.0)
     us = [smooth_displacement(lev, 0.02, seed=s) for s in (1, 2)]
     V = lev.da.createGlobalVec()
     V.set(1.0)
     solver = PhaseFieldSolver(problem)
     solver.solve(us, V)
 
-    def energy(x):
-        terms = [problem.shape_energy(i, u, x) for i, u in enumerate(us)]
-        return problem.total(terms, problem.length(x))
+    def mismatch(x):
+        return sum(problem.mismatch_factor * problem.shape_energy(i, u, x).mismatch
+                   for i, u in enumerate(us))
 
-    e0 = energy(V)
-    rng = np.random.default_rng(0)
+    def length(x):
+        return params.mu * problem.length(x)
+
+    # the elastic energy does not depend on V: leaving it out keeps its large constant from
+    # drowning the differences below in rounding
+    def energy(x):
+        return mismatch(x) + length(x)
+
+    e0, l0 = energy(V), length(V)
+    t = 1e-3
     for trial in range(3):
-        dV = V.duplicate()
-        dV.setArray(rng.standard_normal(dV.getLocalSize()))
-        t = 1e-3
+        dV = _direction(lev, trial)
         plus, minus = V.copy(), V.copy()
         plus.axpy(t, dV)
         minus.axpy(-t, dV)
         slope = (energy(plus) - energy(minus)) / (2 * t)
         curvature = (energy(plus) + energy(minus) - 2 * e0) / t**2
+        share = (length(plus) + length(minus) - 2 * l0) / t**2 / curvature
+        print(f"\n{dim}D direction {trial}: |slope| / curvature {abs(slope) / curvature:.2e}, "
+              f"length share of the curvature {share:.2f}")
+        assert 0.2 < share < 0.8  # both terms matter in the v-system
         # at the minimiser the slope is zero up to the solver tolerance, the curvature positive
         assert curvature > 0
-        assert abs(slope) < 1e-6 * curvature, (slope, curvature)
+        assert abs(slope) < 1e-8 * curvature, (slope, curvature)
+        for vec in (dV, plus, minus):
+            vec.destroy()
+    for vec in us + [V]:
+        vec.destroy()
+    solver.destroy()
+    problem.destroy()
+    lev.destroy()
 
 
 def _run(specs, level, coarse, **kw):

@@ -1,0 +1,186 @@
+"""The H1 Riesz map (7.4) and its use by the deformation descent.
+
+R = M + sigma^2/2 K per component, inverted by KSP (prefix ``riesz_``) with PCMG over the DMDA
+hierarchy and Galerkin coarse operators; TAO LMVM's initial Hessian applies R^-1 through a
+PCPYTHON.  Right-hand sides are functions of the node coordinates, so every test marked
+``mpi`` solves the same problem on any number of ranks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from petsc4py import PETSc
+
+from problems import small_problem
+
+from petscavg.grid.level import create_hierarchy
+from petscavg.solvers.deformation import DeformationSolver
+from petscavg.solvers.riesz import RieszMap, RieszPC
+
+SIGMA = 0.05  # the default -sigma
+
+
+def dual_vector(lev) -> PETSc.Vec:
+    """A dof-d vector with smooth and grid-scale parts, a function of the coordinates."""
+    x = lev.node_coordinates()
+    d = lev.dim
+    comps = []
+    for k in range(d):
+        rough = np.sin(x @ (12.9898 * (k + 1) * np.array([3.0, 7.0, 11.0])[:d]))
+        smooth = np.cos(np.pi * (k + 1) * (x @ np.array([1.0, 2.0, 3.0])[:d]))
+        comps.append(0.5 * rough + smooth)
+    vec = lev.dav.createGlobalVec()
+    vec.setArray(np.stack(comps, axis=1).ravel())
+    return vec
+
+
+def _relative_residual(riesz: RieszMap, x: PETSc.Vec, b: PETSc.Vec) -> float:
+    r = b.duplicate()
+    riesz.mult(x, r)
+    r.axpy(-1.0, b)
+    value = r.norm() / b.norm()
+    r.destroy()
+    return value
+
+
+@pytest.mark.mpi
+def test_solved_to_a_tolerance_with_level_independent_iterations():
+    """With CG to rtol 1e-10 (options), R x = b holds to 1e-8, and the number of
+    MG-preconditioned CG iterations does not grow with the level (4, 5, 6: within 2)."""
+    opts = PETSc.Options()
+    opts["riesz_ksp_type"] = "cg"
+    opts["riesz_ksp_rtol"] = "1e-10"
+    counts = {}
+    for level in (4, 5, 6):
+        lev = create_hierarchy(PETSc.COMM_WORLD, 2, level, level)[0]
+        riesz = RieszMap(lev, SIGMA)
+        assert riesz.ksp.getType() == "cg"
+        b = dual_vector(lev)
+        x = b.duplicate()
+        its = []
+        component, solution = lev.da.createGlobalVec(), lev.da.createGlobalVec()
+        for k in range(lev.dim):  # what apply() does, with the count of every component
+            b.strideGather(k, component)
+            riesz.ksp.solve(component, solution)
+            assert riesz.ksp.getConvergedReason() > 0
+            its.append(riesz.ksp.getIterationNumber())
+        component.destroy()
+        solution.destroy()
+        riesz.apply(b, x)
+        residual = _relative_residual(riesz, x, b)
+        counts[level] = its
+        print(f"\nlevel {level}: CG iterations per component {its}, "
+              f"|R x - b| / |b| {residual:.1e}")
+        assert residual < 1e-8
+        for vec in (b, x):
+            vec.destroy()
+        riesz.destroy()
+        lev.destroy()
+    flat = [n for its in counts.values() for n in its]
+    assert min(flat) > 1  # it iterated (the default is a single V-cycle)
+    assert max(flat) - min(flat) <= 2, counts
+
+
+@pytest.mark.mpi
+def test_the_default_is_one_v_cycle_that_reduces_the_residual():
+    """Without options: preonly, one V-cycle per component, which reduces the residual of R
+    by well over a factor 10 (the measured factor is about 1e-2)."""
+    lev = create_hierarchy(PETSc.COMM_WORLD, 2, 5, 5)[0]
+    riesz = RieszMap(lev, SIGMA)
+    assert riesz.ksp.getType() == "preonly"
+    b = dual_vector(lev)
+    x = b.duplicate()
+    riesz.apply(b, x)
+    residual = _relative_residual(riesz, x, b)
+    print(f"\none V-cycle: |R x - b| / |b| {residual:.2e}")
+    assert residual < 0.1
+    for obj in (b, x, riesz):
+        obj.destroy()
+    lev.destroy()
+
+
+def _galerkin_chain(pc: PETSc.PC, fine: PETSc.Mat) -> PETSc.Mat:
+    """P^T A P down PCMG's own interpolations, to the coarsest level."""
+    A = fine
+    for k in range(pc.getMGLevels() - 1, 0, -1):
+        P = pc.getMGInterpolation(k)
+        coarse = A.ptap(P)
+        if A is not fine:
+            A.destroy()
+        A = coarse
+    return A
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim, level, coarsest", [(2, 5, 2), (2, 6, 3), (3, 4, 2)])
+def test_multigrid_levels_and_galerkin_coarse_operator(dim, level, coarsest):
+    """PCMG has level - coarsest + 1 levels; its coarse operator has the coarse grid's size and
+    is P^T R P (Galerkin), not a rediscretisation or the fine matrix; the smoothers are the
+    defaults (Richardson + Jacobi); and none of the defaults given as options remains in the
+    options database afterwards."""
+    lev = create_hierarchy(PETSc.COMM_WORLD, dim, level, level)[0]
+    before = set(PETSc.Options().getAll())
+    riesz = RieszMap(lev, SIGMA, coarsest=coarsest)
+    assert set(PETSc.Options().getAll()) == before
+    pc = riesz.ksp.getPC()
+    assert pc.getType() == "mg"
+    assert pc.getMGLevels() == level - coarsest + 1
+    coarse_op, _ = pc.getMGCoarseSolve().getOperators()
+    nodes = (2**coarsest + 1) ** dim
+    assert coarse_op.getSize() == (nodes, nodes)
+    reference = _galerkin_chain(pc, riesz.scalar)
+    diff = coarse_op.copy()
+    diff.axpy(-1.0, reference)
+    error = diff.norm(PETSc.NormType.FROBENIUS)
+    size = reference.norm(PETSc.NormType.FROBENIUS)
+    assert error <= 1e-12 * size, (error, size)
+    for k in range(1, pc.getMGLevels()):
+        smoother = pc.getMGSmoother(k)
+        assert smoother.getType() == "richardson"
+        assert smoother.getPC().getType() == "jacobi"
+    for obj in (diff, reference, riesz):
+        obj.destroy()
+    lev.destroy()
+
+
+def test_user_options_win_over_the_defaults_and_stay():
+    """An option the user gave is used (not the default) and is not removed."""
+    opts = PETSc.Options()
+    opts["riesz_mg_levels_pc_type"] = "sor"
+    lev = create_hierarchy(PETSc.COMM_SELF, 2, 4, 4)[0]
+    riesz = RieszMap(lev, SIGMA)
+    pc = riesz.ksp.getPC()
+    assert pc.getMGSmoother(1).getPC().getType() == "sor"
+    assert opts.getString("riesz_mg_levels_pc_type") == "sor"
+    assert not opts.hasName("riesz_pc_mg_galerkin")
+    riesz.destroy()
+    lev.destroy()
+
+
+@pytest.mark.mpi
+def test_lmvm_initial_hessian_applies_the_riesz_map():
+    """TAO's initial-Hessian KSP of the deformation solver is a PCPYTHON whose context is the
+    RieszPC of the solver's Riesz map, and solving with it gives R^-1 b; TAO's defaults given
+    as options (the line search) do not remain in the options database."""
+    problem, lev, params = small_problem(2, 5)
+    riesz = RieszMap(lev, params.sigma)
+    before = set(PETSc.Options().getAll())
+    solver = DeformationSolver(problem, riesz, 5, "lmvm")
+    assert set(PETSc.Options().getAll()) == before
+    assert not PETSc.Options().hasName("phi_tao_ls_type")
+    assert solver.tao.getType() == "lmvm"
+    ksp = solver.tao.getLMVMH0KSP()
+    pc = ksp.getPC()
+    assert pc.getType() == "python"
+    context = pc.getPythonContext()
+    assert isinstance(context, RieszPC) and context.riesz is riesz
+    b = dual_vector(lev)
+    through_tao, direct = b.duplicate(), b.duplicate()
+    ksp.solve(b, through_tao)
+    riesz.apply(b, direct)
+    through_tao.axpy(-1.0, direct)
+    assert through_tao.norm() <= 1e-12 * direct.norm()
+    for obj in (b, through_tao, direct, solver, riesz, problem):
+        obj.destroy()
+    lev.destroy()
