@@ -122,6 +122,11 @@ def run(files: list[str], want_help: bool) -> int:
                  f"{shapes[0].dim}), {mpi.size} ranks, output {params.outdir}")
         averager = Averager(params, shapes, comm)
         summary = averager.run(write=True)
+        unconverged = [f"{lv['level']} ({lv['reason']})" for lv in summary["levels"]
+                       if not lv["converged"]]
+        if unconverged and mpi.rank == 0:
+            log.warning("petscavg: warning: not converged on level " + ", ".join(unconverged)
+                        + f" (stopping test -stop {params.stop}); see summary.json")
         summary["performance"] = performance(mpi, params)
         summary["complete"] = False  # until the pictures and surfaces are written too
         path = os.path.join(params.outdir, "summary.json")

@@ -45,10 +45,18 @@ OPTIONS = [
     ("sigma", float, 0.05, "smoothing length sigma of the H1 metric (7.4), in units of Omega"),
     ("descent_steps", int, 5, "deformation descent steps per shape and alternation (K)"),
     ("descent", str, "lmvm",
-     "deformation descent: lmvm (TAO LMVM, Riesz map as initial Hessian) or sd "
-     "(preconditioned steepest descent, the paper's method)"),
-    ("threshold", float, 2e-4, "stop a level when the change of (V, Phi_i) is below this"),
-    ("max_it", int, 60, "maximum alternations per level"),
+     "lmvm: the paper's alternation (V solve, then TAO LMVM per shape); sd: the alternation "
+     "with the paper's preconditioned steepest descent; reduced: one TAO LMVM over all "
+     "deformations of the reduced energy min_V E (V solved in every evaluation)"),
+    ("stop", str, "gradient", "stopping test of a level: gradient (-gtol and -ftol) or change "
+     "(the paper's: the change of (V, Phi_i) below -threshold twice)"),
+    ("gtol", float, 1e-2, "converged when sqrt(g^T R^-1 g) of dE/du at the optimal V has fallen "
+     "by this factor from its largest value on the level (and -ftol holds)"),
+    ("ftol", float, 1e-7, "... and the relative energy decrease of the last step "
+     "is below this"),
+    ("threshold", float, 2e-4, "-stop change: stop a level when the change of (V, Phi_i) is below "
+     "this (the paper's criterion)"),
+    ("max_it", int, 60, "maximum alternations (or descent iterations, reduced) per level"),
     ("resolution", int, 0, "raster resolution of the input masks (default 2^L + 1)"),
     ("align", str, "centroid", "pre-alignment of file inputs: none, centroid or principal"),
     ("margin", float, 0.1, "free space around the inputs' common box (fraction of its side)"),
@@ -107,6 +115,9 @@ class Parameters:
     sigma: float = _D["sigma"]
     descent_steps: int = _D["descent_steps"]
     descent: str = _D["descent"]
+    stop: str = _D["stop"]
+    gtol: float = _D["gtol"]
+    ftol: float = _D["ftol"]
     threshold: float = _D["threshold"]
     max_it: int = _D["max_it"]
     resolution: int = _D["resolution"]
@@ -173,8 +184,14 @@ class Parameters:
         if self.elastic_domain not in ("object", "homogeneous"):
             raise UserError(f"-elastic_domain {self.elastic_domain}: "
                             "expected object or homogeneous")
-        if self.descent not in ("lmvm", "sd"):
-            raise UserError(f"-descent {self.descent}: expected lmvm or sd")
+        if self.descent not in ("reduced", "lmvm", "sd"):
+            raise UserError(f"-descent {self.descent}: expected reduced, lmvm or sd")
+        if self.stop not in ("gradient", "change"):
+            raise UserError(f"-stop {self.stop}: expected gradient or change")
+        if not 0 < self.gtol < 1:
+            raise UserError(f"-gtol {self.gtol}: must be in (0, 1)")
+        if not self.ftol >= 0:
+            raise UserError(f"-ftol {self.ftol}: must be non-negative")
         if self.descent_steps < 1:
             raise UserError("-descent_steps must be at least 1")
         if self.max_it < 1:

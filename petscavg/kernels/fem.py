@@ -109,3 +109,38 @@ def cell_values(field, corner, N):
                 acc += N[q, c] * fc[c]
             out[e, q] = acc
     return out
+
+
+@njit(**_OPTS)
+def min_corner_det(u, corner, dNc):
+    """Smallest det(I + D u) over the corners of the owned cells (inf if there are none).
+
+    ``u`` (nghost, d) ghosted nodal displacement, ``dNc`` (2^d, 2^d, d) physical gradients of
+    the 2^d basis functions at the 2^d corners of a cell.  In 2D det D Phi of a bilinear map
+    is affine on each cell, so positive corners mean no fold anywhere in the cell; in 3D the
+    corners add to the Gauss points what the quadrature cannot see.
+    """
+    ncell, nc = corner.shape
+    d = u.shape[1]
+    best = np.inf
+    F = np.empty((d, d))
+    for e in range(ncell):
+        for a in range(nc):
+            for i in range(d):
+                for j in range(d):
+                    F[i, j] = 1.0 if i == j else 0.0
+            for c in range(nc):
+                node = corner[e, c]
+                for i in range(d):
+                    ui = u[node, i]
+                    for j in range(d):
+                        F[i, j] += ui * dNc[a, c, j]
+            if d == 2:
+                det = F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]
+            else:
+                det = (F[0, 0] * (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1])
+                       - F[0, 1] * (F[1, 0] * F[2, 2] - F[1, 2] * F[2, 0])
+                       + F[0, 2] * (F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]))
+            if det < best:
+                best = det
+    return best

@@ -26,12 +26,14 @@ from petsc4py import PETSc
 from .composition import BoxGather
 from ..grid.level import Level
 from ..kernels import assembly
-from ..kernels.fem import cell_values
+from ..kernels.fem import cell_values, min_corner_det
+from ..kernels.quadrature import corners, q1_basis
 
 
 @dataclass
 class ShapeEnergy:
-    """Energy terms of one shape: W (elastic), F (mismatch, with 1/eps), min det D Phi."""
+    """Energy terms of one shape: W (elastic), F (mismatch, with 1/eps), min det D Phi (over
+    the Gauss points and the cell corners; W is infinite where it is not positive)."""
 
     elastic: float
     mismatch: float
@@ -77,6 +79,10 @@ class LevelProblem:
                 cq = cell_values(level.ghosted(chi_i), level.corner, level.N)
                 self.omega.append((1.0 - params.delta) * cq + params.delta)
         self.gathers = [BoxGather(level) for _ in range(self.n_shapes)]
+        # basis gradients at the cell corners: folds are checked there as well as at the
+        # Gauss points (in 2D, det D Phi is affine on a cell: positive corners, no fold)
+        _, dnc = q1_basis(corners(level.dim).astype(float))
+        self._dNc = np.ascontiguousarray(dnc / level.h)
         mu, eps = params.mu, self.eps
         self.length_matrix = level.stiffness().copy()
         self.length_matrix.scale(mu * eps)
@@ -115,6 +121,10 @@ class LevelProblem:
             self.va[i], self.vb[i], vbox, lo, shape, lev.dim, lev.h, lev.n,
             self.material, want, g)
         self._count(time.perf_counter() - t0, ug, g if want else None)
+        corner_det = min_corner_det(ug, lev.corner, self._dNc)
+        mindet = min(mindet, corner_det)
+        if not corner_det > 0:
+            w = np.inf
         comm = lev.comm.tompi4py()
         w, f = comm.allreduce(np.array([w, f]), op=MPI.SUM)
         mindet = comm.allreduce(mindet, op=MPI.MIN)

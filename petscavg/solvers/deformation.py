@@ -112,6 +112,20 @@ class DeformationSolver:
         direction.destroy()
         return 0.5 * self.problem.level.h / largest if largest > 0 else 1.0
 
+    def gradient_norm(self, us: list, V: PETSc.Vec) -> float:
+        """sqrt(sum_i g_i^T R^-1 g_i) of g_i = d/du_i (lambda_i W_i + gamma/n F_i) at V.
+
+        With V = V*(u) this is the H1 dual norm of the derivative of the reduced energy
+        min_V E, the measure of the stopping test.  Collective."""
+        direction = self.gradient.duplicate()
+        total = 0.0
+        for i, u in enumerate(us):
+            self.problem.shape_energy(i, u, V, grad=self.gradient)
+            self.riesz.apply(self.gradient, direction)
+            total += self.gradient.dot(direction)
+        direction.destroy()
+        return math.sqrt(max(total, 0.0))
+
     def descend(self, i: int, u: PETSc.Vec, V: PETSc.Vec) -> DescentReport:
         """A few descent steps for shape i from u (updated in place).  Collective."""
         self.current, self.V = i, V
@@ -123,7 +137,12 @@ class DeformationSolver:
         self.first_value = None
         self._first_step = None
         self.tao.setSolution(u)
-        self.tao.solve(u)
+        try:
+            self.tao.solve(u)
+        except PETSc.Error as exc:  # inf or NaN TAO could not back off from
+            raise ConvergenceError(f"deformation {i} (-phi_): TAO stopped with PETSc error "
+                                   f"{exc.ierr} after {self.tao.getIterationNumber()} "
+                                   "iterations") from None
         reason = self.tao.getConvergedReason()
         its = self.tao.getIterationNumber()
         step = compat.tao_step_length(self.tao)

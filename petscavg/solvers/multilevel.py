@@ -29,6 +29,7 @@ from ..model.phasefields import destroy_all, input_fields
 from ..profiling import event
 from .riesz import RieszMap
 from .phasefield import PhaseFieldSolver
+from .reduced import ReducedDescent
 from .segmentation import segmented_fields
 
 log = logging.getLogger(__name__)
@@ -53,14 +54,16 @@ class Alternation:
     min_det: list
     change: float
     seconds: float
+    gradient_norm: float = math.nan  # sqrt(g^T R^-1 g) of dE/du at V = V*(u)
 
     def line(self) -> str:
         fmt = lambda xs, f="{:.3g}": ",".join(f.format(x) for x in xs)  # noqa: E731
         return (f"L{self.level} it {self.iteration:3d}  E {self.energy:.6e}  "
                 f"W {fmt(self.elastic)}  F {fmt(self.mismatch)}  L {self.length:.4g}  "
-                f"| v {self.v_iterations} tao {fmt(self.tao_iterations, '{}')} "
+                f"| v {self.v_iterations} evals {sum(self.tao_evaluations)} "
                 f"step {fmt(self.steps, '{:.2g}')} | det {fmt(self.min_det, '{:.3f}')} "
-                f"| change {self.change:.2e}  {self.seconds:.2f} s")
+                f"| |g| {self.gradient_norm:.2e} change {self.change:.1e}  "
+                f"{self.seconds:.2f} s")
 
 
 @dataclass
@@ -72,6 +75,25 @@ class LevelSummary:
     converged: bool
     final_energy: float
     min_det: list = field(default_factory=list)
+    reason: str = ""
+    evaluations: int = 0
+    v_iterations: int = 0
+    gradient_norms: list = field(default_factory=list)
+
+
+def unfold(problem: LevelProblem, us: list, V: PETSc.Vec, halvings: int = 40) -> None:
+    """Damp each displacement towards the identity (halving it) while it folds, so that every
+    descent starts from finite energy (a fold can appear in 3D after prolongation: det D Phi
+    of a trilinear map is not bounded below by its values at the Gauss points).
+    Collective."""
+    for i, u in enumerate(us):
+        k = 0
+        while not problem.shape_energy(i, u, V).elastic < math.inf and k < halvings:
+            u.scale(0.5)
+            k += 1
+        if k:
+            log.warning("level %d: deformation %d folds at the start; damped by 2^-%d towards "
+                        "the identity", problem.level.level, i, k)
 
 
 def _rms(vec: PETSc.Vec, nodes: int) -> float:
@@ -175,16 +197,28 @@ class Averager:
                 u.set(0.0)
         vsolver = PhaseFieldSolver(problem)
         riesz = RieszMap(level, prm.sigma)
+        if prm.descent == "reduced":
+            try:
+                summary = self._descend_level(level, problem, vsolver, riesz, V, us,
+                                              inputs, masks, t_level)
+            finally:
+                riesz.destroy()
+                vsolver.destroy()
+                problem.destroy()
+            return V, us, inputs, masks, summary
         descent = DeformationSolver(problem, riesz, prm.descent_steps, prm.descent)
         nodes = level.n**level.dim
         V_old = V.duplicate()
         u_old = [u.duplicate() for u in us]
-        converged = False
+        converged, reason = False, "DIVERGED_MAXITS"
         quiet = 0  # consecutive alternations with a change below the threshold
         it = 0
         min_det: list = []
-        energy = math.nan
+        energy = previous = math.nan
+        norms: list = []
+        evaluations = v_total = 0
         try:
+            unfold(problem, us, V)
             for it in range(1, prm.max_it + 1):
                 t0 = time.perf_counter()
                 V.copy(V_old)
@@ -193,7 +227,14 @@ class Averager:
                 event("v-step").begin()
                 v_its = vsolver.solve(us, V)
                 event("v-step").end()
+                v_total += v_its
                 length = problem.length(V)
+                # the stopping test's measure: dE/du at V = V*(u), in the H1 dual norm
+                gnorm = descent.gradient_norm(us, V)
+                norms.append(gnorm)
+                # relative to the largest value on the level: the derivative grows from
+                # the (symmetric) start before the descent brings it down
+                g_ref = max(norms)
                 reports, after_v = [], []
                 event("phi-step").begin()
                 for i, u in enumerate(us):
@@ -211,6 +252,7 @@ class Averager:
                     uo.aypx(-1.0, u)
                     change += _rms(uo, nodes)
                 min_det = [t.min_det for t in terms]
+                evaluations += sum(r.evaluations for r in reports)
                 record = Alternation(
                     level=level.level, iteration=it, energy=energy,
                     energy_after_v=float(sum(after_v) + prm.mu * length),
@@ -219,16 +261,26 @@ class Averager:
                     tao_iterations=[r.iterations for r in reports],
                     tao_evaluations=[r.evaluations for r in reports],
                     steps=[r.step for r in reports], min_det=min_det, change=change,
-                    seconds=time.perf_counter() - t0)
+                    seconds=time.perf_counter() - t0, gradient_norm=gnorm)
                 self.history.append(record)
                 log.info(record.line())
                 if self.series is not None and it % prm.monitor_output == 0:
                     fields = level_fields(level, V, inputs, masks, us, prm)
                     self.series.add(fields, prm, self._frame_attrs())
                     fields.destroy()
-                quiet = quiet + 1 if change < prm.threshold else 0
-                if quiet >= 2:  # twice in a row: a single slow alternation is not convergence
-                    converged = True
+                decrease = ((previous - energy) / abs(previous) if math.isfinite(previous)
+                            else math.inf)
+                previous = energy
+                if prm.stop == "change":
+                    quiet = quiet + 1 if change < prm.threshold else 0
+                    if quiet >= 2:  # twice in a row: one slow alternation is not convergence
+                        converged, reason = True, "CONVERGED_CHANGE"
+                        break
+                elif gnorm <= prm.gtol * g_ref and decrease <= prm.ftol:
+                    converged, reason = True, "CONVERGED_GRADIENT"
+                    break
+                if all(r.iterations == 0 for r in reports) and not decrease > 0:
+                    reason = "DIVERGED_STALLED"  # no shape moved and the energy did not fall
                     break
         finally:
             V_old.destroy()
@@ -239,10 +291,67 @@ class Averager:
             problem.destroy()
         summary = LevelSummary(level=level.level, nodes=level.n, alternations=it,
                                seconds=time.perf_counter() - t_level, converged=converged,
-                               final_energy=energy, min_det=min_det)
-        log.info(f"level {level.level} ({level.n}^{level.dim}): {it} alternations, "
-                 f"{summary.seconds:.1f} s, {'converged' if converged else 'not converged'}")
+                               final_energy=energy, min_det=min_det, reason=reason,
+                               evaluations=evaluations, v_iterations=v_total,
+                               gradient_norms=norms)
+        self._report(summary, "alternations")
         return V, us, inputs, masks, summary
+
+    def _report(self, summary: LevelSummary, unit: str) -> None:
+        norms = summary.gradient_norms
+        ratio = norms[-1] / max(norms) if norms and max(norms) > 0 else 0.0
+        state = "converged" if summary.converged else "NOT converged"
+        log.info(f"level {summary.level} ({summary.nodes}^{self.dim}): {summary.alternations} "
+                 f"{unit}, {summary.evaluations} evaluations, {summary.seconds:.1f} s, "
+                 f"{state} ({summary.reason}), |g|/max|g| {ratio:.1e}")
+
+    def _descend_level(self, level: Level, problem: LevelProblem, vsolver, riesz, V, us,
+                       inputs, masks, t_level: float) -> LevelSummary:
+        """The level by one descent of the reduced energy (:mod:`.reduced`)."""
+        prm = self.params
+        clock = [time.perf_counter()]
+        counts = [0, 0]  # evaluations, v iterations at the previous record
+
+        def monitor(it) -> None:
+            elastic, mismatch, dets = ([t.elastic for t in it.terms],
+                                       [t.mismatch for t in it.terms],
+                                       [t.min_det for t in it.terms])
+            now = time.perf_counter()
+            record = Alternation(
+                level=level.level, iteration=it.iteration, energy=it.energy,
+                energy_after_v=it.energy, elastic=elastic, mismatch=mismatch,
+                length=it.length, v_iterations=it.v_iterations - counts[1],
+                tao_iterations=[1 if it.iteration else 0] * len(us),
+                tao_evaluations=[it.evaluations - counts[0]] * len(us),
+                steps=[it.step] * len(us), min_det=dets, change=math.nan,
+                seconds=now - clock[0], gradient_norm=it.gradient_norm)
+            clock[0] = now
+            counts[:] = [it.evaluations, it.v_iterations]
+            self.history.append(record)
+            log.info(record.line())
+            if (self.series is not None and it.iteration
+                    and it.iteration % prm.monitor_output == 0):
+                fields = level_fields(level, V, inputs, masks, us, prm)
+                self.series.add(fields, prm, self._frame_attrs())
+                fields.destroy()
+
+        descent = ReducedDescent(problem, riesz, vsolver, max_it=prm.max_it, gtol=prm.gtol,
+                                 ftol=prm.ftol, monitor=monitor)
+        try:
+            unfold(problem, us, V)
+            outcome = descent.run(us, V)
+        finally:
+            descent.destroy()
+        last = outcome.history[-1]
+        summary = LevelSummary(
+            level=level.level, nodes=level.n, alternations=outcome.iterations,
+            seconds=time.perf_counter() - t_level, converged=outcome.converged,
+            final_energy=last.energy, min_det=[t.min_det for t in last.terms],
+            reason=outcome.reason, evaluations=outcome.evaluations,
+            v_iterations=last.v_iterations,
+            gradient_norms=[h.gradient_norm for h in outcome.history])
+        self._report(summary, "iterations")
+        return summary
 
     def summary(self) -> dict:
         return {
@@ -252,6 +361,7 @@ class Averager:
             "ranks": self.comm.getSize(),
             "petsc_version": compat.version_string(),
             "seconds": getattr(self, "seconds", math.nan),
+            "converged": bool(self.levels_done) and all(s.converged for s in self.levels_done),
             "levels": [asdict(s) for s in self.levels_done],
             "history": [asdict(h) for h in self.history],
             "parameters": self.params.as_dict(),
