@@ -275,10 +275,7 @@ def _line_count(path: str) -> int:
 
 # modules known to be too long: the maintainers' to split (a strict xfail turns into a failure
 # once the module is short enough, so that the mark is removed with the fix)
-TOO_LONG = {
-    "petscavg.post.figures": "petscavg/post/figures.py has 645 lines (limit 500): split the "
-                             "figures by product",
-}
+TOO_LONG: dict = {}
 
 
 def _length_cases():

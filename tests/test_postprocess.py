@@ -17,7 +17,7 @@ from petsc4py import PETSc
 from problems import run_cli
 
 from petscavg.post import nifti, surfaces
-from petscavg.post.figures import isometry_range
+from petscavg.post.canvas import isometry_range
 from petscavg.post.postprocess import postprocess
 from petscavg.post.result import PostprocessError, run_on_root
 from petscavg.inputs.meshes import edge_counts

@@ -20,6 +20,7 @@ Read from ``average.h5`` (the finest level) and ``summary.json`` of OUTDIR:
 * ``surfaces.png`` (3D, drawn from :mod:`petscavg.surfaces`): the average surface and each
   input's surface coloured by its signed distance to the average (figure 8.7).
 
+Drawing conventions (styles, slices, axes, files) are :mod:`petscavg.post.canvas`'s.
 3D fields are shown on their mid slices x = 1/2, y = 1/2 and z = 1/2 (one row or column
 each); the deformation on a slice is the in-plane part of Phi_i.  Coordinates are those of
 Omega = [0, 1]^d; for image inputs the y axis points down, as in the image.  Only matplotlib's
@@ -35,14 +36,15 @@ from __future__ import annotations
 import logging
 import math
 import os
-from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Optional
 
 import numpy as np
 
 from ..errors import UserError
-from ..output.atomic import atomic_path
 from ..weights import parse_weights
+from .canvas import (SHAPE_COLOURS, STYLE, Plane, check_png, contour, finite, frame_axes,
+                     isometry_range, new_figure, nice, paged, planes, save_png, scale_note,
+                     set_title, show_field)
 from .result import Result, run_on_root
 
 log = logging.getLogger(__name__)
@@ -55,12 +57,7 @@ _INPUTS_PER_PAGE = {2: 30, 3: 8}
 # checks per side of Omega in the deformed checkerboard, and nodes drawn per side at most
 _CHECKS = 16
 _MAX_MESH_NODES = 257
-_DPI = 110
-_STYLE = {"font.size": 10, "axes.titlesize": 10.5, "figure.titlesize": 13,
-          "axes.labelsize": 10, "legend.fontsize": 8.5, "image.interpolation": "nearest"}
 _CHECK_COLOURS = ["#f2f2f2", "#c4c4c4", "#fdae6b", "#d94801"]
-_SHAPE_COLOURS = ["tab:blue", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:olive",
-                  "tab:cyan", "tab:gray"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -82,7 +79,7 @@ def figure_files(outdir: str, *, length_range: Optional[tuple] = None,
     """The figures of :func:`write_figures`, drawn by this process alone.  Not collective."""
     import matplotlib
 
-    with matplotlib.rc_context(_STYLE), Result(outdir) as result:
+    with matplotlib.rc_context(STYLE), Result(outdir) as result:
         written = [draw_inputs(result), draw_average(result)]
         written += draw_deformations(result, length_range=length_range, det_range=det_range)
         energy = draw_energy(result)
@@ -98,177 +95,8 @@ def figure_files(outdir: str, *, length_range: Optional[tuple] = None,
 # Slices: 2D fields as they are, 3D fields on their three mid planes
 
 
-@dataclass(frozen=True)
-class Plane:
-    """A plane of Omega shown as an image: all of Omega in 2D, a mid slice in 3D.
-
-    ``normal`` is the axis (0, 1, 2 = x, y, z) held at 1/2 (None in 2D); ``axes`` are the
-    (horizontal, vertical) axes of the picture.
-    """
-
-    normal: Optional[int]
-    axes: tuple
-
-    @property
-    def name(self) -> str:
-        return "" if self.normal is None else f"{'xyz'[self.normal]} = 1/2"
-
-    def nodes(self, field: np.ndarray) -> np.ndarray:
-        """(vertical, horizontal) array of a node field (vector components kept last)."""
-        if self.normal is None:
-            return field
-        return np.take(field, (field.shape[0] - 1) // 2, axis=2 - self.normal)
-
-    def cells(self, field: np.ndarray) -> np.ndarray:
-        """Cell field on the plane: the mean of the two cell layers that meet there."""
-        if self.normal is None:
-            return field
-        m = field.shape[0] // 2
-        axis = 2 - self.normal
-        return 0.5 * (np.take(field, m - 1, axis=axis) + np.take(field, m, axis=axis))
-
-    def in_plane(self, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The (horizontal, vertical) components of a node vector field on the plane."""
-        on = self.nodes(vectors)
-        return on[..., self.axes[0]], on[..., self.axes[1]]
-
-
-def planes(dim: int) -> list[Plane]:
-    if dim == 2:
-        return [Plane(None, (0, 1))]
-    # dropping the normal's C axis leaves the others in C order: rows = the larger axis
-    return [Plane(k, tuple(a for a in range(3) if a != k)) for k in range(3)]
-
-
 # ---------------------------------------------------------------------------------------------
 # Helpers
-
-
-def _figure(ncols: int, nrows: int, width: float = 3.1, height: float = 3.0):
-    import warnings
-
-    with warnings.catch_warnings():
-        # mplot3d is not used; its toolkit may come from another matplotlib on the path
-        # (Debian's, beside a virtual environment's), which only makes matplotlib warn
-        warnings.filterwarnings("ignore", message="Unable to import Axes3D")
-        from matplotlib.figure import Figure
-
-    return Figure(figsize=(width * ncols + 0.6, height * nrows + 0.9), dpi=_DPI,
-                  layout="constrained")
-
-
-def _title(fig, *pieces: str) -> None:
-    """Figure title from pieces (never split), joined greedily into lines that fit the width."""
-    import re
-
-    limit = max(30, int(fig.get_figwidth() * 10.5))  # characters of 13 pt text per line
-    shown = lambda text: len(re.sub(r"\\[a-zA-Z]+|[${}^_]", "x", text))  # noqa: E731
-
-    lines: list[str] = []
-    for piece in pieces:
-        if lines and shown(lines[-1]) + 2 + shown(piece) <= limit:
-            lines[-1] += "; " + piece
-        else:
-            lines.append(piece)
-    fig.suptitle("\n".join(lines))
-
-
-def _save(fig, path: str) -> str:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=_DPI, bbox_inches="tight")  # keeps legends below
-    return path
-
-
-def check_png(path: str) -> None:
-    """Raise if the PNG at ``path`` is missing or of one colour (a blank picture)."""
-    from matplotlib import image
-
-    pixels = image.imread(path)
-    if pixels.ndim < 2 or pixels.size == 0 or float(np.ptp(pixels[..., :3])) == 0.0:
-        raise RuntimeError(f"{path}: the picture is blank")
-
-
-def _paged(stem: str, items: Sequence, per_page: int) -> list[tuple[str, Sequence]]:
-    """(file name, items) for pages of at most ``per_page`` items: stem.png, stem_2.png, ..."""
-    pages = [items[k:k + per_page] for k in range(0, len(items), per_page)] or [items]
-    return [(f"{stem}.png" if p == 0 else f"{stem}_{p + 1}.png", chunk)
-            for p, chunk in enumerate(pages)]
-
-
-def _y_down(result: Result) -> bool:
-    """Image inputs: their y axis runs down the image, so show Omega's y axis downwards."""
-    return result.dim == 2 and result.frames[0].units == "pixel"
-
-
-def _frame_axes(ax, result: Result, plane: Plane, labels: bool = True) -> None:
-    h = result.h
-    ax.set_xlim(-h / 2, 1 + h / 2)
-    ax.set_ylim((1 + h / 2, -h / 2) if _y_down(result) else (-h / 2, 1 + h / 2))
-    ax.set_aspect("equal")
-    if labels:
-        ax.set_xlabel("xyz"[plane.axes[0]])
-        ax.set_ylabel("xyz"[plane.axes[1]])
-    ax.tick_params(labelsize=8)
-
-
-def _finite(ax, data: np.ndarray, what: str) -> bool:
-    """False (and a note in the panel instead of an empty picture) if no value is finite."""
-    if np.isfinite(data).any():
-        return True
-    log.warning("%s: no finite values to show", what)
-    ax.text(0.5, 0.5, f"{what}:\nno finite values", ha="center", va="center",
-            transform=ax.transAxes, color="crimson")
-    return False
-
-
-def _image(ax, result: Result, data: np.ndarray, cells: bool, **kwargs):
-    h = result.h
-    extent = (0.0, 1.0, 0.0, 1.0) if cells else (-h / 2, 1 + h / 2, -h / 2, 1 + h / 2)
-    masked = np.ma.masked_invalid(data)
-    return ax.imshow(masked, origin="lower", extent=extent, **kwargs)
-
-
-def _contour(ax, result: Result, field: np.ndarray, **kwargs) -> bool:
-    """The 1/2 level line of a node field; False if the field does not cross 1/2."""
-    if not (np.nanmin(field) < 0.5 < np.nanmax(field)):
-        return False
-    x = result.nodes
-    ax.contour(x, x, field, levels=[0.5], **kwargs)
-    return True
-
-
-def _scale_note(result: Result) -> str:
-    frame = result.frames[0]
-    if frame.units == "1":
-        return r"$\Omega = [0, 1]^%d$" % result.dim
-    return (r"$\Omega = [0, 1]^%d$; one unit of $\Omega$ is %.4g %s of input 0"
-            % (result.dim, result.scale(0), frame.units))
-
-
-def _nice(x: float) -> float:
-    """The smallest of 1, 1.5, 2, 3, 4, 5, 6, 8 times a power of ten that is >= x."""
-    if not x > 0:
-        return 0.0
-    power = 10.0 ** math.floor(math.log10(x))
-    for step in (1, 1.5, 2, 3, 4, 5, 6, 8, 10):
-        if step * power >= x * (1 - 1e-12):
-            return step * power
-    return 10 * power
-
-
-def isometry_range(values: Sequence[np.ndarray], centre: float,
-                   factors: Optional[tuple] = None) -> tuple[float, float]:
-    """Colour range around the isometry value ``centre`` (module docstring)."""
-    if factors is not None:
-        return factors[0] * centre, factors[1] * centre
-    finite = np.concatenate([np.asarray(v, dtype=float).ravel() for v in values])
-    finite = finite[np.isfinite(finite)]
-    if finite.size == 0:
-        return 0.97 * centre, 1.03 * centre
-    low, high = np.percentile(finite, [2, 98])
-    half = max(centre - low, high - centre, 1e-3 * centre)
-    half = _nice(half / centre) * centre
-    return centre - half, centre + half
 
 
 # ---------------------------------------------------------------------------------------------
@@ -278,7 +106,7 @@ def isometry_range(values: Sequence[np.ndarray], centre: float,
 def draw_inputs(result: Result) -> list[str]:
     n, dim = result.n_shapes, result.dim
     written = []
-    for name, shapes in _paged("inputs", list(range(n)), _INPUTS_PER_PAGE[dim]):
+    for name, shapes in paged("inputs", list(range(n)), _INPUTS_PER_PAGE[dim]):
         if dim == 2:
             ncols = min(len(shapes), 5)
             nrows = math.ceil(len(shapes) / ncols)
@@ -286,33 +114,33 @@ def draw_inputs(result: Result) -> list[str]:
         else:
             ncols, nrows = 3, len(shapes)
             cells = [(i, p) for i in shapes for p in planes(3)]
-        fig = _figure(ncols, nrows)
+        fig = new_figure(ncols, nrows)
         axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
         im = None
         for ax, (i, plane) in zip(axes, cells):
             v = plane.nodes(result[f"input_{i}"])
             chi = plane.nodes(result[f"mask_{i}"])
-            if _finite(ax, v, f"v_{i}"):
-                im = _image(ax, result, v, cells=False, cmap="gray", vmin=0.0, vmax=1.0)
-            _contour(ax, result, chi, colors="tab:orange", linewidths=1.2)
+            if finite(ax, v, f"v_{i}"):
+                im = show_field(ax, result, v, cells=False, cmap="gray", vmin=0.0, vmax=1.0)
+            contour(ax, result, chi, colors="tab:orange", linewidths=1.2)
             where = f", {plane.name}" if plane.name else ""
             ax.set_title(f"$v_{{{i}}}$: {result.label(i)}{where}")
-            _frame_axes(ax, result, plane)
+            frame_axes(ax, result, plane)
         for ax in axes[len(cells):]:
             ax.set_axis_off()
         if im is not None:
             fig.colorbar(im, ax=axes.tolist(), shrink=0.6,
                          label="phase field $v_i$ (0 on the contour)")
-        _title(fig, "Inputs: phase fields $v_i$ and masks $\\chi_i = 1/2$ (orange)",
-               f"level {result.level} ({result.n}$^{dim}$ nodes)", _scale_note(result))
-        written.append(_save(fig, os.path.join(result.outdir, name)))
+        set_title(fig, "Inputs: phase fields $v_i$ and masks $\\chi_i = 1/2$ (orange)",
+               f"level {result.level} ({result.n}$^{dim}$ nodes)", scale_note(result))
+        written.append(save_png(fig, os.path.join(result.outdir, name)))
     return written
 
 
 def draw_average(result: Result) -> str:
     dim = result.dim
     shown = planes(dim)
-    fig = _figure(len(shown), 1, width=5.6 if dim == 2 else 3.6,
+    fig = new_figure(len(shown), 1, width=5.6 if dim == 2 else 3.6,
                   height=4.6 if dim == 2 else 3.5)
     axes = np.atleast_1d(fig.subplots(1, len(shown), squeeze=False)).ravel()
     V = result["V"]
@@ -321,28 +149,28 @@ def draw_average(result: Result) -> str:
     im = None
     for ax, plane in zip(axes, shown):
         values = plane.nodes(V)
-        if _finite(ax, values, "V"):
-            im = _image(ax, result, values, cells=False, cmap="gray", vmin=0.0, vmax=1.0)
+        if finite(ax, values, "V"):
+            im = show_field(ax, result, values, cells=False, cmap="gray", vmin=0.0, vmax=1.0)
         handles = []
         from matplotlib.lines import Line2D
 
         for i, field in enumerate(deformed):
-            colour = _SHAPE_COLOURS[i % len(_SHAPE_COLOURS)]
-            if _contour(ax, result, plane.nodes(field), colors=colour, linewidths=0.9,
+            colour = SHAPE_COLOURS[i % len(SHAPE_COLOURS)]
+            if contour(ax, result, plane.nodes(field), colors=colour, linewidths=0.9,
                         linestyles="--"):
                 handles.append(Line2D([], [], color=colour, ls="--", lw=0.9,
                                       label=f"$\\chi_{{{i}}}\\circ\\Phi_{{{i}}}^{{-1}}$"))
-        if _contour(ax, result, plane.nodes(average), colors="red", linewidths=2.0):
+        if contour(ax, result, plane.nodes(average), colors="red", linewidths=2.0):
             handles.insert(0, Line2D([], [], color="red", lw=2.0, label="average object"))
         if handles and (plane.normal is None or plane.normal == 0) and len(handles) <= 9:
             ax.legend(handles=handles, loc="lower right", framealpha=0.85)
         ax.set_title("$V$" + (f", {plane.name}" if plane.name else ""))
-        _frame_axes(ax, result, plane)
+        frame_axes(ax, result, plane)
     if im is not None:
         fig.colorbar(im, ax=axes.tolist(), shrink=0.8, label="average phase field $V$")
-    _title(fig, f"Average of {result.n_shapes} shapes: phase field $V$",
-           "average object: average_mask = 1/2 (red)", _scale_note(result))
-    return _save(fig, os.path.join(result.outdir, "average.png"))
+    set_title(fig, f"Average of {result.n_shapes} shapes: phase field $V$",
+           "average object: average_mask = 1/2 (red)", scale_note(result))
+    return save_png(fig, os.path.join(result.outdir, "average.png"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -395,9 +223,9 @@ def draw_deformations(result: Result, length_range: Optional[tuple] = None,
         + [("det", det_lim)]
     average = result["average_mask"]
     written = []
-    for name, shapes in _paged("deformations", list(range(n_shapes)), _PER_PAGE[dim]):
+    for name, shapes in paged("deformations", list(range(n_shapes)), _PER_PAGE[dim]):
         rows = [(i, plane) for i in shapes for plane in planes(dim)]
-        fig = _figure(len(columns), len(rows), width=2.9, height=2.85)
+        fig = new_figure(len(columns), len(rows), width=2.9, height=2.85)
         axes = fig.subplots(len(rows), len(columns), squeeze=False)
         images = {}
         for r, (i, plane) in enumerate(rows):
@@ -407,26 +235,26 @@ def draw_deformations(result: Result, length_range: Optional[tuple] = None,
                 fields["area"] = areas[i]
             for c, (kind, lim) in enumerate(columns):
                 ax = axes[r, c]
-                _frame_axes(ax, result, plane, labels=(c == 0 or r == len(rows) - 1))
+                frame_axes(ax, result, plane, labels=(c == 0 or r == len(rows) - 1))
                 if kind == "input":
                     v = plane.nodes(result[f"input_{i}"])
-                    if _finite(ax, v, f"v_{i}"):
-                        _image(ax, result, v, cells=False, cmap="gray", vmin=0.0, vmax=1.0)
-                    _contour(ax, result, plane.nodes(result[f"mask_{i}"]), colors="tab:orange",
+                    if finite(ax, v, f"v_{i}"):
+                        show_field(ax, result, v, cells=False, cmap="gray", vmin=0.0, vmax=1.0)
+                    contour(ax, result, plane.nodes(result[f"mask_{i}"]), colors="tab:orange",
                              linewidths=1.0)
                     ax.set_title(f"$v_{{{i}}}$: {result.label(i)}{where}")
                 elif kind == "deformation":
                     _checkerboard(ax, result, plane, result[f"displacement_{i}"],
                                   result[f"mask_{i}"])
-                    _contour(ax, result, plane.nodes(average), colors="red", linewidths=1.0)
+                    contour(ax, result, plane.nodes(average), colors="red", linewidths=1.0)
                     ax.set_title(f"$\\Phi_{{{i}}}$ on a checkerboard{where}")
                 else:
                     data = plane.cells(fields[kind])
                     label = {"length": f"$|D\\Phi_{{{i}}}|_2$",
                              "area": f"$|\\mathrm{{cof}}\\,D\\Phi_{{{i}}}|_2$",
                              "det": f"$\\det D\\Phi_{{{i}}}$"}[kind]
-                    if _finite(ax, data, kind):
-                        images[kind] = _image(ax, result, data, cells=True, cmap="RdBu_r",
+                    if finite(ax, data, kind):
+                        images[kind] = show_field(ax, result, data, cells=True, cmap="RdBu_r",
                                               vmin=lim[0], vmax=lim[1])
                         ax.set_title(f"{label}{where}\n[{np.nanmin(data):.4g}, "
                                      f"{np.nanmax(data):.4g}]", fontsize=9.5)
@@ -446,11 +274,11 @@ def draw_deformations(result: Result, length_range: Optional[tuple] = None,
         for c, (kind, _) in enumerate(columns):
             if kind in images:
                 _colourbar(fig, images[kind], axes[:, c], bars[kind])
-        _title(fig, "Deformations $\\Phi_i$ onto the average: $v_i$",
+        set_title(fig, "Deformations $\\Phi_i$ onto the average: $v_i$",
                "the image under $\\Phi_i$ of input $i$'s checkerboard-textured domain (orange: "
                "the shape)", "local change of length and volume (blue: compressed, red: "
                "stretched, white: isometric)")
-        written.append(_save(fig, os.path.join(result.outdir, name)))
+        written.append(save_png(fig, os.path.join(result.outdir, name)))
     return written
 
 
@@ -466,7 +294,7 @@ def _positive(values) -> np.ndarray:
 def draw_energy(result: Result) -> Optional[str]:
     summary = result.summary()
     history = (summary or {}).get("history") or []
-    fig = _figure(2, 2, width=5.4, height=3.5)
+    fig = new_figure(2, 2, width=5.4, height=3.5)
     axes = fig.subplots(2, 2, squeeze=False).ravel()
     if not history:
         for ax in axes:
@@ -474,7 +302,7 @@ def draw_energy(result: Result) -> Optional[str]:
                     transform=ax.transAxes)
             ax.set_axis_off()
         fig.suptitle("Energy history")
-        return _save(fig, os.path.join(result.outdir, "energy.png"))
+        return save_png(fig, os.path.join(result.outdir, "energy.png"))
     n = result.n_shapes
     params = (summary or {}).get("parameters") or result.parameters
     gamma, mu = float(params.get("gamma", 1.0)), float(params.get("mu", 1.0))
@@ -491,8 +319,8 @@ def draw_energy(result: Result) -> Optional[str]:
     def per_shape(ax, values, title):
         for i in range(values.shape[1]):
             ax.plot(x, _positive(values[:, i]), lw=0.9 if many else 1.4,
-                    color=_SHAPE_COLOURS[i % len(_SHAPE_COLOURS)],
-                    ls="-" if i < len(_SHAPE_COLOURS) else "--",
+                    color=SHAPE_COLOURS[i % len(SHAPE_COLOURS)],
+                    ls="-" if i < len(SHAPE_COLOURS) else "--",
                     label=None if many else f"{i}: {labels[i]}")
         ax.set_title(title + (f" ({n} shapes)" if many else ""))
         if not many:
@@ -531,9 +359,9 @@ def draw_energy(result: Result) -> Optional[str]:
         ax.set_xlabel("alternation (v-step + deformation steps)")
         ax.grid(True, which="major", alpha=0.3)
         ax.set_xlim(0.5, len(history) + 0.5)
-    _title(fig, "Energy during the iteration (figure 7.1)",
+    set_title(fig, "Energy during the iteration (figure 7.1)",
            "dotted lines: prolongation to the next level")
-    return _save(fig, os.path.join(result.outdir, "energy.png"))
+    return save_png(fig, os.path.join(result.outdir, "energy.png"))
 
 
 def _short_log_labels(ax, values: np.ndarray) -> None:
@@ -570,15 +398,15 @@ def surface_figure(result: Result, average: tuple, inputs: list) -> str:
     from matplotlib import cm
     from matplotlib.colors import Normalize
 
-    with matplotlib.rc_context(_STYLE):
+    with matplotlib.rc_context(STYLE):
         panels = 1 + len(inputs)
         ncols = min(panels, 4)
         nrows = math.ceil(panels / ncols)
-        fig = _figure(ncols, nrows, width=3.4, height=3.3)
+        fig = new_figure(ncols, nrows, width=3.4, height=3.3)
         units = result.frames[0].units
         values = np.concatenate([d for _, _, _, d in inputs]) if inputs else np.zeros(1)
         span = float(np.percentile(np.abs(values), 98)) if values.size else 0.0
-        span = _nice(span) if span > 0 else 1e-3 * result.scale(0)
+        span = nice(span) if span > 0 else 1e-3 * result.scale(0)
         norm = Normalize(-span, span)
         cmap = matplotlib.colormaps["RdBu_r"]
         _mesh_axes(fig, nrows, ncols, 1, average[0], average[1], None, "average shape")
@@ -591,9 +419,9 @@ def surface_figure(result: Result, average: tuple, inputs: list) -> str:
         shown = "units of $\\Omega$" if units == "1" else units
         fig.colorbar(mappable, ax=fig.axes, shrink=0.75,
                      label=f"signed distance to the average\nsurface ({shown}; < 0 inside)")
-        _title(fig, "Input surfaces coloured by the distance of their image under $\\Phi_i$ to "
-               "the average surface (figure 8.7)", _scale_note(result))
-        path = _save(fig, os.path.join(result.outdir, "surfaces.png"))
+        set_title(fig, "Input surfaces coloured by the distance of their image under $\\Phi_i$ to "
+               "the average surface (figure 8.7)", scale_note(result))
+        path = save_png(fig, os.path.join(result.outdir, "surfaces.png"))
     check_png(path)
     return path
 
