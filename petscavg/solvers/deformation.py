@@ -43,6 +43,21 @@ class DescentReport:
 _TAO_REASONS = {v: k for k, v in vars(PETSc.TAO.Reason).items() if isinstance(v, int)}
 
 
+def configure_lmvm(tao: PETSc.TAO, prefix: str, h0: PETSc.Mat, inverse) -> None:
+    """Set up a TAO LMVM whose initial Hessian is ``h0`` (the Riesz map), applied inverted by
+    the PCPYTHON context ``inverse``; Armijo's line search by default, which backs off from
+    the infinite energy of a fold.  Collective."""
+    tao.setLMVMH0(h0)
+    with solver_defaults(prefix, {"tao_ls_type": "armijo"}):
+        tao.setFromOptions()
+        tao.setUp()
+    ksp = tao.getLMVMH0KSP()
+    ksp.setType("preonly")
+    pc = ksp.getPC()
+    pc.setType("python")
+    pc.setPythonContext(inverse)
+
+
 class DeformationSolver:
     """TAO descent for the deformations of one level (one TAO shared by all shapes).
 
@@ -70,19 +85,10 @@ class DeformationSolver:
         tao.setObjectiveGradient(self._objective_gradient, self.gradient)
         tao.setMaximumIterations(steps)
         tao.setTolerances(gatol=0.0, grtol=0.0, gttol=0.0)
-        tao.setLMVMH0(riesz.matrix)
         tao.setMonitor(self._monitor)
         x = lev.dav.createGlobalVec()
         tao.setSolution(x)
-        # Armijo backs off from the infinite energy of a fold (module docstring)
-        with solver_defaults(self.prefix, {"tao_ls_type": "armijo"}):
-            tao.setFromOptions()
-            tao.setUp()
-        ksp = tao.getLMVMH0KSP()
-        ksp.setType("preonly")
-        pc = ksp.getPC()
-        pc.setType("python")
-        pc.setPythonContext(RieszPC(riesz))
+        configure_lmvm(tao, self.prefix, riesz.matrix, RieszPC(riesz))
         self._x = x
         self.tao = tao
 

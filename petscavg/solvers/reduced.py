@@ -28,7 +28,7 @@ from petsc4py import PETSc
 from .. import compat
 from ..errors import ConvergenceError
 from ..model.energy import LevelProblem
-from .defaults import solver_defaults
+from .deformation import configure_lmvm
 from .phasefield import PhaseFieldSolver
 from .riesz import RieszMap
 
@@ -284,16 +284,8 @@ class ReducedDescent:
             tao.setSolution(self.X)
             tao.setMaximumIterations(self.max_it)
             tao.setMaximumFunctionEvaluations(max(100, 20 * self.max_it))
-            tao.setLMVMH0(self.H0)
             tao.setConvergenceTest(self._convergence_test)
-            with solver_defaults(self.prefix, {"tao_ls_type": "armijo"}):
-                tao.setFromOptions()
-                tao.setUp()
-            ksp = tao.getLMVMH0KSP()
-            ksp.setType("preonly")
-            pc = ksp.getPC()
-            pc.setType("python")
-            pc.setPythonContext(self.block)
+            configure_lmvm(tao, self.prefix, self.H0, self.block)
             try:
                 tao.solve(self.X)
             except PETSc.Error as exc:  # inf/NaN from a trial TAO could not back off from

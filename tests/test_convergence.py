@@ -1,0 +1,98 @@
+"""The deformation descent's safety and stopping test: folds seen at the cell corners, levels
+that say whether and why they stopped, and the same result on 1 and 2 ranks."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from problems import run_cli, small_problem
+
+GAUSS = 0.5 - 0.5 / np.sqrt(3.0)  # the Gauss point nearest a cell's lower corner, reference
+
+
+def _push_node(lev, node, shift):
+    """A displacement that moves the grid node at ``node`` by ``shift`` (units of Omega)."""
+    u = lev.dav.createGlobalVec()
+    u.set(0.0)
+    arr = u.getArray().reshape(-1, lev.dim)
+    arr[np.all(np.abs(lev.node_coordinates() - node) < 1e-12, axis=1)] = shift
+    return u
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("t", [0.9, 1.05, 1.2])
+def test_folds_at_cell_corners_are_infinite_energy(t):
+    """Pushing one node by t h along x gives det D Phi = 1 - t (1 - eta) on the cells to its
+    right: 1 - t at their lower corners, 1 - (1 - GAUSS) t > 0 at every Gauss point for
+    t < 1.268.  For 1 < t < 1.268 only the corners see the fold, and the energy must be
+    infinite; min det is the corner value 1 - t."""
+    problem, lev, _ = small_problem(dim=2, level=4)
+    V = lev.da.createGlobalVec()
+    V.set(1.0)
+    u = _push_node(lev, np.array([0.5, 0.5]), np.array([t * lev.h, 0.0]))
+    assert 1.0 - (1.0 - GAUSS) * t > 0  # the Gauss points alone see no fold
+    terms = problem.shape_energy(0, u, V)
+    assert terms.min_det == pytest.approx(1.0 - t, abs=1e-12)
+    if t > 1.0:
+        assert terms.elastic == np.inf and problem.objective(0, terms) == np.inf
+    else:
+        assert np.isfinite(terms.elastic) and terms.elastic > 0
+    for vec in (u, V):
+        vec.destroy()
+    problem.destroy()
+    lev.destroy()
+
+
+SMALL = ["-level", "5", "-coarse_level", "4", "-figures", "0"]
+
+
+def _summary(out):
+    with open(out / "summary.json", encoding="utf-8") as f:
+        return json.load(f)
+
+
+def test_levels_say_whether_and_why_they_stopped(tmp_path):
+    """Capped levels are 'not converged (DIVERGED_MAXITS)' in summary.json and in a final
+    warning; a loose gradient tolerance is met and reported as converged."""
+    capped = run_cli([*SMALL, "-max_it", "3", "-outdir", str(tmp_path / "capped")], timeout=300)
+    assert capped.returncode == 0, capped.stderr
+    s = _summary(tmp_path / "capped")
+    assert s["converged"] is False
+    for lv in s["levels"]:
+        assert lv["converged"] is False and lv["reason"] == "DIVERGED_MAXITS"
+        assert len(lv["gradient_norms"]) == lv["alternations"] == 3
+        assert all(g > 0 for g in lv["gradient_norms"])
+    assert "not converged on level 4 (DIVERGED_MAXITS), 5 (DIVERGED_MAXITS)" in capped.stdout
+
+    loose = run_cli([*SMALL, "-max_it", "40", "-gtol", "0.9", "-ftol", "1",
+                     "-outdir", str(tmp_path / "loose")], timeout=300)
+    assert loose.returncode == 0, loose.stderr
+    s = _summary(tmp_path / "loose")
+    assert s["converged"] is True and "not converged" not in loose.stdout
+    for lv in s["levels"]:
+        norms = lv["gradient_norms"]
+        assert lv["reason"] == "CONVERGED_GRADIENT" and lv["alternations"] < 40
+        assert norms[-1] <= 0.9 * max(norms)
+
+
+def test_same_average_on_one_and_two_ranks(tmp_path):
+    """The default solver's fields and energies do not depend on the partition (its
+    smoothers and solves are partition independent; only roundoff differs)."""
+    runs = {}
+    for ranks in (1, 2):
+        out = tmp_path / f"ranks{ranks}"
+        result = run_cli([*SMALL, "-max_it", "8", "-outdir", str(out)], ranks=ranks,
+                         timeout=300)
+        assert result.returncode == 0, result.stderr
+        with h5py.File(out / "average.h5", "r") as f:
+            runs[ranks] = ({k: f[k][()] for k in ("V", "displacement_0", "displacement_1")},
+                           [h["energy"] for h in _summary(out)["history"]])
+    (f1, e1), (f2, e2) = runs[1], runs[2]
+    for key in f1:
+        assert np.max(np.abs(f1[key] - f2[key])) < 1e-9, key
+    assert len(e1) == len(e2)
+    assert np.max(np.abs(np.array(e1) - np.array(e2)) / np.array(e1)) < 1e-10
