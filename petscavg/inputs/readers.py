@@ -144,7 +144,7 @@ def read_shapes(paths: list[str], *, resolution: int, margin: float = 0.1,
 
     ``resolution``: nodes per direction covering Omega (at least 3); ``margin``: free space on
     each side as a fraction of the largest side of the common box; ``align``: "none",
-    "centroid" or "principal" (see :mod:`petscavg.frame`); ``label``: "nonzero" or a comma
+    "centroid" or "principal" (see :mod:`petscavg.inputs.placement`); ``label``: "nonzero" or a comma
     list of label values for label maps; ``components``: keep the k largest connected
     components (0: all); ``threshold``: grey-level threshold in [0, 1] (None: Otsu);
     ``dim``: force 2 or 3 (default: that of the first input; all inputs must agree);

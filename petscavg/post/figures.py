@@ -17,7 +17,7 @@ Read from ``average.h5`` (the finest level) and ``summary.json`` of OUTDIR:
 * ``energy.png``: the energy terms against the alternation (figure 7.1), log scale, with the
   level changes marked: elastic W_i and mismatch F_i per shape, the length L[V], and the
   total E = sum_i (lambda_i W_i + gamma/n F_i) + mu L with its three weighted parts;
-* ``surfaces.png`` (3D, drawn from :mod:`petscavg.surfaces`): the average surface and each
+* ``surfaces.png`` (3D, drawn from :mod:`petscavg.post.surfaces`): the average surface and each
   input's surface coloured by its signed distance to the average (figure 8.7).
 
 Drawing conventions (styles, slices, axes, files) are :mod:`petscavg.post.canvas`'s.

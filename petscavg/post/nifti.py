@@ -3,7 +3,7 @@
 The fields of a run live on the nodes of Omega = [0, 1]^d, in the average's frame.  Input i's
 frame (``frame_matrix_i``, ``frame_offset_i``: y = offset + matrix @ x) maps Omega to input i's
 physical coordinates, undoing its rigid pre-alignment, and its raster (``input_shape_i``,
-``input_affine_i``, recorded by :mod:`petscavg.readers` for images, arrays and NIfTI) maps
+``input_affine_i``, recorded by :mod:`petscavg.inputs.readers` for images, arrays and NIfTI) maps
 voxel indices to the same coordinates.  A field is resampled onto the raster by following,
 for every voxel, index -> physical point -> Omega, and interpolating linearly there
 (``scipy.ndimage.affine_transform``: the composite map is affine, so no coordinate arrays are

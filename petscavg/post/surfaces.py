@@ -18,7 +18,7 @@
 * ``surfaces.json``: units, enclosed volume and area of the average surface (and two grid
   estimates of its volume), and per input the mean, RMS and largest |distance|;
 * ``surfaces.png`` (with the figures): the average and the input surfaces coloured by
-  distance (:func:`petscavg.figures.surface_figure`).
+  distance (:func:`petscavg.post.figures.surface_figure`).
 
 Not collective: called on rank 0 by :func:`petscavg.postprocess.postprocess`.
 """
