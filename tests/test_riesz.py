@@ -169,8 +169,8 @@ def test_lmvm_initial_hessian_applies_the_riesz_map():
     solver = DeformationSolver(problem, riesz, 5, "lmvm")
     assert set(PETSc.Options().getAll()) == before
     assert not PETSc.Options().hasName("phi_tao_ls_type")
-    assert solver.tao.getType() == "lmvm"
-    ksp = solver.tao.getLMVMH0KSP()
+    assert solver.taos[0].getType() == "lmvm"
+    ksp = solver.taos[0].getLMVMH0KSP()
     pc = ksp.getPC()
     assert pc.getType() == "python"
     context = pc.getPythonContext()

@@ -43,12 +43,13 @@ class DescentReport:
 _TAO_REASONS = {v: k for k, v in vars(PETSc.TAO.Reason).items() if isinstance(v, int)}
 
 
-def configure_lmvm(tao: PETSc.TAO, prefix: str, h0: PETSc.Mat, inverse) -> None:
+def configure_lmvm(tao: PETSc.TAO, prefix: str, h0: PETSc.Mat, inverse,
+                   defaults: dict | None = None) -> None:
     """Set up a TAO LMVM whose initial Hessian is ``h0`` (the Riesz map), applied inverted by
     the PCPYTHON context ``inverse``; Armijo's line search by default, which backs off from
-    the infinite energy of a fold.  Collective."""
+    the infinite energy of a fold (``defaults``: more default options).  Collective."""
     tao.setLMVMH0(h0)
-    with solver_defaults(prefix, {"tao_ls_type": "armijo"}):
+    with solver_defaults(prefix, {"tao_ls_type": "armijo", **(defaults or {})}):
         tao.setFromOptions()
         tao.setUp()
     ksp = tao.getLMVMH0KSP()
@@ -59,8 +60,10 @@ def configure_lmvm(tao: PETSc.TAO, prefix: str, h0: PETSc.Mat, inverse) -> None:
 
 
 class DeformationSolver:
-    """TAO descent for the deformations of one level (one TAO shared by all shapes).
-
+    """TAO descent for the deformations of one level, one TAO per shape, so that each shape
+    keeps its own quasi-Newton history from one alternation to the next
+    (``-phi_tao_lmvm_recycle``, default true; the step scale tau_i is then frozen after the
+    first descent, so that the history stays consistent with the scaled objective).
     Collective.
     """
 
@@ -79,18 +82,25 @@ class DeformationSolver:
         self.method = method
         self.steps = steps
         self.first_value: float | None = None  # shape energy where the last descent started
-        tao = PETSc.TAO().create(comm=lev.comm)
-        tao.setOptionsPrefix(self.prefix)
-        tao.setType("lmvm")
-        tao.setObjectiveGradient(self._objective_gradient, self.gradient)
-        tao.setMaximumIterations(steps)
-        tao.setTolerances(gatol=0.0, grtol=0.0, gttol=0.0)
-        tao.setMonitor(self._monitor)
-        x = lev.dav.createGlobalVec()
-        tao.setSolution(x)
-        configure_lmvm(tao, self.prefix, riesz.matrix, RieszPC(riesz))
-        self._x = x
-        self.tao = tao
+        self._x = lev.dav.createGlobalVec()
+        # keep each shape's quasi-Newton history across alternations (measured: the same
+        # energy in a quarter of the time on the bars' level 5 than restarting it)
+        self.recycle = PETSc.Options().getBool(self.prefix + "tao_lmvm_recycle", True)
+        self.descents = [0] * problem.n_shapes
+        self.taos = []
+        if method != "sd":
+            for _ in range(problem.n_shapes):
+                tao = PETSc.TAO().create(comm=lev.comm)
+                tao.setOptionsPrefix(self.prefix)
+                tao.setType("lmvm")
+                tao.setObjectiveGradient(self._objective_gradient, self.gradient)
+                tao.setMaximumIterations(steps)
+                tao.setTolerances(gatol=0.0, grtol=0.0, gttol=0.0)
+                tao.setMonitor(self._monitor)
+                tao.setSolution(self._x)
+                configure_lmvm(tao, self.prefix, riesz.matrix, RieszPC(riesz),
+                               {"tao_lmvm_recycle": "true" if self.recycle else "false"})
+                self.taos.append(tao)
 
     def _objective_gradient(self, tao, x, g) -> float:
         i = self.current
@@ -142,23 +152,26 @@ class DeformationSolver:
         before = self.evaluations
         self.first_value = None
         self._first_step = None
-        self.tao.setSolution(u)
+        tao = self.taos[i]
+        tao.setSolution(u)
         try:
-            self.tao.solve(u)
+            tao.solve(u)
         except PETSc.Error as exc:  # inf or NaN TAO could not back off from
             raise ConvergenceError(f"deformation {i} (-phi_): TAO stopped with PETSc error "
-                                   f"{exc.ierr} after {self.tao.getIterationNumber()} "
+                                   f"{exc.ierr} after {tao.getIterationNumber()} "
                                    "iterations") from None
-        reason = self.tao.getConvergedReason()
-        its = self.tao.getIterationNumber()
-        step = compat.tao_step_length(self.tao)
+        reason = tao.getConvergedReason()
+        its = tao.getIterationNumber()
+        step = compat.tao_step_length(tao)
         name = _TAO_REASONS.get(reason, str(reason))
         if reason == PETSc.TAO.Reason.DIVERGED_NAN:
             raise ConvergenceError(f"deformation {i} (-phi_): TAO {name} after {its} iterations")
         # the paper's rule on the first step of the descent: double tau when TAO took the
         # full first step, else keep the step it accepted
         first = self._first_step if self._first_step is not None else step
-        self.tau[i] *= 2.0 if first >= 1.0 else max(first, 1e-3)
+        if not (self.recycle and self.descents[i] > 0):
+            self.tau[i] *= 2.0 if first >= 1.0 else max(first, 1e-3)
+        self.descents[i] += 1
         return DescentReport(its, self.evaluations - before, step, self.tau[i], name)
 
     def _energy(self, i: int, u: PETSc.Vec, grad: PETSc.Vec | None = None) -> float:
@@ -210,6 +223,7 @@ class DeformationSolver:
         return DescentReport(its, self.evaluations - before, tau, tau, reason)
 
     def destroy(self) -> None:
-        self.tao.destroy()
+        for tao in self.taos:
+            tao.destroy()
         self.gradient.destroy()
         self._x.destroy()
