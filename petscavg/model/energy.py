@@ -33,7 +33,8 @@ from ..kernels.quadrature import corners, q1_basis
 @dataclass
 class ShapeEnergy:
     """Energy terms of one shape: W (elastic), F (mismatch, with 1/eps), min det D Phi (over
-    the Gauss points and the cell corners; W is infinite where it is not positive)."""
+    the Gauss points and the cell corners; W is infinite where it is not positive, or at a
+    corner not above CORNER_DET_MIN h)."""
 
     elastic: float
     mismatch: float
@@ -52,6 +53,13 @@ class KernelStats:
 
 
 KERNEL_STATS = KernelStats()
+
+# The Gauss points do not see a cell corner collapse, and the line search would stop a step
+# short of det = 0 there; a corner kept at det ~ 1e-16 becomes det = 0 after prolongation (in
+# 2D det D Phi is affine on a cell, so the finer level's corners repeat the coarser level's
+# values).  So the barrier at the corners is CORNER_DET_MIN h: it halves with every
+# refinement, and a prolongated deformation stays admissible on the finer level.
+CORNER_DET_MIN = 1e-4
 
 
 class LevelProblem:
@@ -123,7 +131,7 @@ class LevelProblem:
         self._count(time.perf_counter() - t0, ug, g if want else None)
         corner_det = min_corner_det(ug, lev.corner, self._dNc)
         mindet = min(mindet, corner_det)
-        if not corner_det > 0:
+        if not corner_det > CORNER_DET_MIN * lev.h:
             w = np.inf
         comm = lev.comm.tompi4py()
         w, f = comm.allreduce(np.array([w, f]), op=MPI.SUM)
