@@ -144,7 +144,6 @@ class ReducedDescent:
         self.v_iterations = 0
         self.last: tuple | None = None  # (energy, terms, length) of the last evaluation
         self.history: list[Iterate] = []
-        self.g0 = math.nan
         self.block = _BlockRiesz(riesz, lev, n)
         size = ((n * m, None), (n * m, None))
         self.H0 = PETSc.Mat().createPython(size, self.block, comm=lev.comm)
@@ -186,8 +185,8 @@ class ReducedDescent:
         return self.scale * energy
 
     def dual_norm(self, g: PETSc.Vec) -> float:
-        """sqrt(g^T R^-1 g) of a stacked derivative (unscaled R).  Collective."""
-        self.norm_ctx.scale = 1.0
+        """sqrt(g^T R^-1 g) of a stacked derivative (unscaled R); R^-1 g is left in
+        ``self._dual``.  Collective."""
         self.norm_ctx.apply(None, g, self._dual)
         return math.sqrt(max(g.dot(self._dual), 0.0))
 
@@ -248,7 +247,6 @@ class ReducedDescent:
         self._tao_gradient.copy(self._y)
         self._y.axpy(-1.0, self._g_prev)
         sy = self._s.dot(self._y)
-        self.norm_ctx.scale = 1.0
         self.norm_ctx.apply(None, self._y, self._dual)
         yry = self._y.dot(self._dual)
         if sy > 0 and yry > 0:
@@ -260,21 +258,16 @@ class ReducedDescent:
         """Descend from ``us`` (and V as the first guess of the v-solves).  Collective."""
         self.V = V
         self._start(us)
-        self.g0 = self.dual_norm(self.G)
+        g0 = self.dual_norm(self.G)
         # the objective is scale * J, with the scale that makes the first step R^-1 dJ move
         # points by about h/2 (the steps of the paper's descent, resolution independent)
-        direction = self.G.duplicate()
-        self.norm_ctx.scale = 1.0
-        self.norm_ctx.apply(None, self.G, direction)
-        largest = direction.norm(PETSc.NormType.INFINITY)
-        direction.destroy()
+        largest = self._dual.norm(PETSc.NormType.INFINITY)
         self.scale = 0.5 * self.problem.level.h / largest if largest > 0 else 1.0
-        self.block.scale = 1.0
         self.X.copy(self._x_prev)
         self.G.copy(self._g_prev)
         self._g_prev.scale(self.scale)
         self._record(0, 0.0)
-        if self.g0 == 0.0:
+        if g0 == 0.0:
             return LevelOutcome(True, "CONVERGED_GRADIENT", 0, self.evaluations, self.history)
         tao = PETSc.TAO().create(comm=self.problem.level.comm)
         try:
