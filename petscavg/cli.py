@@ -1,14 +1,22 @@
-"""The command-line run: options -> shapes -> multilevel averaging -> output.
+"""The command-line run: options -> output folder -> shapes -> multilevel averaging -> output.
+
+Before any work every option is checked (:func:`check_options`), the memory the run needs is
+estimated and compared with what the machine has available (:func:`check_memory`), and the
+output folder is created, tested for writing on every rank and emptied of an earlier run's
+files (:func:`prepare_outdir`; refused without ``-overwrite``).
 
 User mistakes (:class:`UserError`) are found on every rank before any collective work, or
-agreed on collectively, and end the run with one line on stderr and exit status 2.  A solver
-failure ends with exit status 3.  Anything else is a bug: its traceback is printed and MPI is
-aborted so that no rank waits forever.
+agreed on collectively, and end the run with one line on stderr (printed by rank 0) and exit
+status 2 on every rank.  A solver failure ends with exit status 3.  Anything else is a bug: its
+traceback is printed and MPI is aborted so that no rank waits forever.
 """
 
 from __future__ import annotations
 
+import ctypes
 import logging
+import os
+import re
 import sys
 import time
 import traceback
@@ -16,13 +24,14 @@ import traceback
 from petsc4py import PETSc
 
 from .errors import ConvergenceError, UserError
-from .logs import configure_logging
+from .logs import ALWAYS, configure_logging, log_to_file, set_quiet, to_file_only
 
 log = logging.getLogger("petscavg")
 
 
 def agree(comm, error: Exception | None) -> None:
-    """Collective: if any rank failed, raise the first failure's error on every rank."""
+    """Collective: if any rank failed, raise the first failure's error on every rank (a
+    UserError stays one)."""
     message = f"{error}" if error is not None else ""
     kind = type(error).__name__ if error is not None else ""
     failures = comm.allgather((kind, message))
@@ -31,6 +40,21 @@ def agree(comm, error: Exception | None) -> None:
             if kind == "UserError":
                 raise UserError(message)
             raise RuntimeError(message)
+
+
+def collectively(mpi, step, *args):
+    """``step(*args)`` on every rank, its failure (a UserError or a bug) agreed on.
+    Collective."""
+    result, error = None, None
+    try:
+        result = step(*args)
+    except UserError as exc:
+        error = exc
+    except Exception as exc:  # noqa: BLE001 - a bug: shown here, re-raised on every rank
+        traceback.print_exc()
+        error = exc
+    agree(mpi, error)
+    return result
 
 
 def load_shapes(params, comm) -> list:
@@ -67,6 +91,8 @@ def load_shapes(params, comm) -> list:
                             "PETSc's 32-bit indices")
     except UserError as exc:
         error = exc
+    except MemoryError:
+        error = UserError("reading the inputs ran out of memory: lower -level or -resolution")
     except Exception as exc:  # an unreadable file may fail in a library: still one line
         error = UserError(f"reading the inputs failed: {exc}")
     agree(comm, error)
@@ -93,11 +119,269 @@ def performance(mpi, params) -> dict:
     return perf
 
 
-def run(files: list[str], want_help: bool) -> int:
+# ---------------------------------------------------------------------------------------------
+# Every option heard
+
+
+def _list_solver_options(comm) -> None:
+    """Let PETSc print the options of every solver prefix, as ``-help`` does
+    (:mod:`petscavg.solvers.help`) but with a Riesz map of two multigrid levels, so that the
+    coarse solver's options are listed too.  Collective."""
+    from .grid.level import create_hierarchy
+    from .solvers.defaults import solver_defaults
+    from .solvers.riesz import RieszMap
+
+    opts = PETSc.Options()
+    added = not opts.hasName("help")
+    if added:
+        opts.setValue("help", "")
+    level = create_hierarchy(comm, 2, 3, 3)[0]
+    objects = []
+    try:
+        for prefix in ("v_", "seg_"):
+            ksp = PETSc.KSP().create(comm=comm)
+            objects.append(ksp)
+            ksp.setOptionsPrefix(prefix)
+            ksp.setType("cg")
+            ksp.getPC().setType("jacobi")
+            ksp.setFromOptions()
+        objects.append(RieszMap(level, 0.05))
+        tao = PETSc.TAO().create(comm=comm)
+        objects.append(tao)
+        tao.setOptionsPrefix("phi_")
+        tao.setType("lmvm")
+        with solver_defaults("phi_", {"tao_ls_type": "armijo"}):
+            tao.setFromOptions()
+    finally:
+        for obj in objects:
+            obj.destroy()
+        level.destroy()
+        if added:
+            opts.delValue("help")
+
+
+def solver_option_names(comm) -> list[str]:
+    """The names (without the dash) of the options the solvers list with ``-help``, read from
+    PETSc's help text (captured from rank 0's standard output, then sent to all).
+    Collective."""
+    import tempfile
+
+    libc = ctypes.CDLL(None)
+    sys.stdout.flush()
+    with tempfile.TemporaryFile() as tmp:
+        saved = os.dup(1)
+        try:
+            libc.fflush(None)
+            os.dup2(tmp.fileno(), 1)
+            _list_solver_options(comm)
+            libc.fflush(None)
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+        tmp.seek(0)
+        text = tmp.read().decode("utf-8", errors="replace")
+    names = sorted(set(re.findall(r"(?<![\w-])-((?:v|phi|riesz|seg)_\w+)", text)))
+    return comm.tompi4py().bcast(names, root=0)
+
+
+def check_options(comm) -> list[str]:
+    """UserError naming the options of the database that the program does not know (with
+    the nearest valid names); returns the solver options that could be neither confirmed nor
+    refused (:func:`petscavg.options.check_option_names`).  Collective."""
+    from .options import (SOLVER_PREFIXES, check_option_names, option_kinds,
+                          unknown_options_message)
+
+    names = list(PETSc.Options().getAll())
+    errors, _ = check_option_names(names)
+    table = option_kinds()
+    if not errors and not any(n.startswith(SOLVER_PREFIXES) and n not in table for n in names):
+        return []
+    errors, unverified = check_option_names(names, solver_option_names(comm))
+    if errors:
+        raise UserError(unknown_options_message(errors))
+    return unverified
+
+
+def never_used(names: list[str]) -> list[str]:
+    """Those of ``names`` that PETSc never read (``PetscOptionsUsed`` of the PETSc library,
+    which petsc4py does not offer); [] when it cannot be asked.  Not collective."""
+    if not names:
+        return []
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as f:
+            paths = [p.split()[5] for p in f if len(p.split()) >= 6]
+        lib = ctypes.CDLL(next(p for p in paths if os.path.basename(p).startswith("libpetsc")))
+        used_fn = lib.PetscOptionsUsed
+        used_fn.restype = ctypes.c_int
+        used_fn.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.POINTER(ctypes.c_int)]
+    except (OSError, StopIteration, AttributeError):
+        return []
+    out = []
+    for name in names:
+        used = ctypes.c_int(1)
+        if used_fn(None, name.encode(), ctypes.byref(used)) == 0 and not used.value:
+            out.append(name)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Memory known before it is used
+
+
+def count_and_dimension(params) -> tuple[int, int | None]:
+    """The number of inputs and their (largest) dimension, without reading them."""
+    from .inputs.memory import input_dimension
+    from .inputs.shapes import GENERATORS
+
+    specs = params.shape_list()
+    generated = [s for s in specs if s.partition(":")[0] in GENERATORS]
+    if generated:
+        return len(specs), max(2 if s.startswith("bar") else 3 for s in generated)
+    from .inputs.paths import expand_inputs
+
+    files = expand_inputs(specs)
+    return len(files), input_dimension(files)
+
+
+def check_memory(params, n_shapes: int, dim: int, mpi) -> None:
+    """Log the estimated peak memory per rank; UserError (on every rank) if the ranks on one
+    machine need more than it has available, unless -memory_check 0.  Collective."""
+    from mpi4py import MPI
+
+    from .inputs.memory import available_mb, describe, estimate_mb
+
+    if dim == 3 and params.level > 9:
+        raise UserError(f"-level {params.level}: 3D grids finer than 513^3 exceed PETSc's "
+                        "32-bit indices")
+    per_rank = estimate_mb(params.level, dim, n_shapes, mpi.size)
+    node = mpi.Split_type(MPI.COMM_TYPE_SHARED)
+    here, first = node.size, node.rank == 0
+    node.Free()
+    need = per_rank * here
+    available = available_mb()
+    shown = f", {describe(available)} available" if available is not None else ""
+    together = f", {describe(need)} for the {here} ranks on this machine" if here > 1 else ""
+    log.info(f"memory: about {describe(per_rank)} per rank estimated ({dim}D level "
+             f"{params.level}, {n_shapes} shapes, {mpi.size} rank{'s' if mpi.size > 1 else ''})"
+             f"{together}{shown}")
+    error = None
+    if params.memory_check and first and available is not None and need > available:
+        where = f" ({describe(per_rank)} per rank, {here} ranks on {os.uname().nodename})" \
+            if here > 1 else ""
+        error = UserError(
+            f"-level {params.level}: the run needs about {describe(need)} of memory{where} but "
+            f"{describe(available)} is available; lower -level, spread the ranks over more "
+            "machines, or give -memory_check 0 to try anyway")
+    agree(mpi, error)
+
+
+# ---------------------------------------------------------------------------------------------
+# The output folder
+
+
+def prepare_outdir(params, mpi) -> list[str]:
+    """Create the output folder, check that every rank can write in it, and refuse a folder
+    holding an earlier run's files unless -overwrite (then rank 0 removes them; what a run
+    that failed before any result left is removed anyway).  Returns the removed files.
+    Collective."""
+    from .output import fields as output
+
+    outdir = params.outdir
+
+    def failure(exc: OSError) -> UserError:
+        if isinstance(exc, NotADirectoryError) and str(exc).startswith("-outdir"):
+            return UserError(str(exc))
+        return UserError(f"-outdir {outdir}: cannot write there ({exc.strerror or exc})")
+
+    def create():
+        if mpi.rank == 0:
+            try:
+                output.make_outdir(outdir)
+            except OSError as exc:
+                raise failure(exc) from None
+
+    def probe():
+        if not os.path.isdir(outdir):
+            raise UserError(f"-outdir {outdir}: rank {mpi.rank} ({os.uname().nodename}) does "
+                            "not see the folder: give one that all ranks share")
+        try:
+            output.probe_outdir(outdir, mpi.rank)
+        except OSError as exc:
+            raise failure(exc) from None
+
+    def clean():
+        if mpi.rank != 0:
+            return []
+        files = output.run_files(outdir)
+        if files and not params.overwrite and not output.only_leftovers(files):
+            raise UserError(f"-outdir {outdir} holds the files of "
+                            f"{output.describe_run(outdir, files)}: give -overwrite to replace "
+                            "them, or another -outdir")
+        try:
+            output.remove_run_files(outdir, files)
+        except OSError as exc:
+            raise UserError(f"-outdir {outdir}: cannot remove the earlier run's files "
+                            f"({exc.strerror or exc})") from None
+        return files
+
+    collectively(mpi, create)
+    collectively(mpi, probe)
+    return collectively(mpi, clean)
+
+
+# ---------------------------------------------------------------------------------------------
+# The run
+
+
+def _error_line(kind: str, exc: BaseException, rank: int) -> None:
+    """The one line of a failed run, on rank 0's stderr (and in its log file)."""
+    if rank == 0:
+        line = f"petscavg: {kind}: {' '.join(str(exc).split())}"
+        to_file_only(line)
+        sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+
+def prepare(files: list[str], problems: list[str], mpi):
+    """Everything before the solve, in this order: the command line and the option names,
+    the parameters, the memory, the output folder (and the log file in it), the inputs.
+    Returns the parameters, the shapes and the solver options to look at after the run.
+    Collective."""
+    from .options import read_parameters
+
+    def command_line():
+        if problems:
+            raise UserError("; ".join(problems))
+
+    def parameters():
+        params = read_parameters(files)
+        params.validate()
+        return params
+
+    collectively(mpi, command_line)
+    unverified = collectively(mpi, check_options, PETSc.COMM_WORLD) or []
+    params = collectively(mpi, parameters)
+    set_quiet(params.quiet and mpi.rank == 0)
+    n_shapes, dim = collectively(mpi, count_and_dimension, params)
+    if dim is not None:
+        check_memory(params, n_shapes, dim, mpi)
+    removed = prepare_outdir(params, mpi)
+    if mpi.rank == 0:
+        log_to_file(os.path.join(params.outdir, "petscavg.log"))
+        if removed:
+            log.info(f"removed {len(removed)} file{'s' if len(removed) > 1 else ''} of an "
+                     f"earlier run from {params.outdir}")
+    shapes = load_shapes(params, mpi)
+    if shapes[0].dim != dim:
+        check_memory(params, len(shapes), shapes[0].dim, mpi)
+    return params, shapes, unverified
+
+
+def run(files: list[str], want_help: bool, problems: list[str] | None = None) -> int:
     comm = PETSc.COMM_WORLD
     mpi = comm.tompi4py()
     configure_logging(mpi.rank)
-    from .options import read_parameters, usage
+    from .options import usage
 
     if want_help:
         if mpi.rank == 0:
@@ -110,12 +394,9 @@ def run(files: list[str], want_help: bool) -> int:
     t0 = time.perf_counter()
     averager = None
     try:
-        params = read_parameters(files)
-        params.validate()
-        shapes = load_shapes(params, mpi)
+        params, shapes, unverified = prepare(files, problems or [], mpi)
         from .solvers.multilevel import Averager
         from .output import fields as output
-        import os
 
         log.info(f"petscavg: {len(shapes)} shapes ({shapes[0].dim}D), levels "
                  f"{params.coarse_level}..{params.level} ({2**params.level + 1}^"
@@ -136,15 +417,18 @@ def run(files: list[str], want_help: bool) -> int:
         postprocess(params.outdir, mpi, figures=params.figures)
         summary["complete"] = True
         output.write_summary(path, summary, mpi)
-        log.info(f"done in {time.perf_counter() - t0:.1f} s: {params.outdir}")
+        unused = never_used(unverified)
+        if unused and mpi.rank == 0:
+            log.warning("petscavg: warning: no solver read the option"
+                        + ("s " if len(unused) > 1 else " ")
+                        + ", ".join("-" + n for n in unused) + " (see -help)")
+        log.info(f"done in {time.perf_counter() - t0:.1f} s: {params.outdir}", extra=ALWAYS)
         return 0
     except UserError as exc:
-        sys.stderr.write(f"petscavg: error: {exc}\n")
-        sys.stderr.flush()
+        _error_line("error", exc, mpi.rank)
         return 2
     except ConvergenceError as exc:
-        sys.stderr.write(f"petscavg: solver failure: {exc}\n")
-        sys.stderr.flush()
+        _error_line("solver failure", exc, mpi.rank)
         return 3
     except Exception:
         traceback.print_exc()

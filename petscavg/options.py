@@ -8,15 +8,17 @@ An options file is a list of options: ``-options_file inputs/bars2d.opts``.
 
 from __future__ import annotations
 
+import difflib
 import os
+import re
 from dataclasses import dataclass, fields
-from typing import Optional
-
-from petsc4py import PETSc
+from typing import TYPE_CHECKING, Optional
 
 from .errors import UserError
-from .solvers.segmentation import SegmentationParameters
 from .weights import parse_weights
+
+if TYPE_CHECKING:  # imported where used: the table is read before PETSc starts (__main__)
+    from .solvers.segmentation import SegmentationParameters
 
 DEFAULT_SHAPES = "bar:180,bar:118"
 
@@ -48,6 +50,10 @@ OPTIONS = [
      "lmvm: the paper's alternation (V solve, then TAO LMVM per shape); sd: the alternation "
      "with the paper's preconditioned steepest descent; reduced: one TAO LMVM over all "
      "deformations of the reduced energy min_V E (V solved in every evaluation)"),
+    ("h0", str, "metric", "initial Hessian of the LMVM descent: metric (the H1 metric R of (7.4)) "
+     "or elastic (R scaled by -h0_scale plus the elastic stiffness and the Gauss-Newton "
+     "mismatch term at the identity)"),
+    ("h0_scale", float, 1.0, "weight of the metric R in -h0 elastic"),
     ("stop", str, "gradient", "stopping test of a level: gradient (-gtol and -ftol) or change "
      "(the paper's: the change of (V, Phi_i) below -threshold twice)"),
     ("gtol", float, 1e-2, "converged when sqrt(g^T R^-1 g) of dE/du at the optimal V has fallen "
@@ -68,6 +74,11 @@ OPTIONS = [
     ("monitor_output", int, 0, "also write a time series every N alternations (0: never)"),
     ("figures", bool, True, "write PNG figures of the result"),
     ("bench", bool, False, "also measure the triad bandwidth for the performance report"),
+    ("overwrite", bool, False, "replace the files of an earlier run in -outdir (else refused)"),
+    ("quiet", bool, False, "print only warnings, errors and the final line (OUTDIR/petscavg.log "
+     "has the full log)"),
+    ("memory_check", bool, True, "refuse a run whose estimated memory exceeds what this "
+     "machine has available (0: run anyway)"),
     # Segmentation of grey images (4.1), for grey values in [0, 1] on Omega = [0, 1]^d with
     # eps = h.  Only two ratios matter for the minimiser.  sqrt(beta / alpha) = 0.03 is the
     # length over which u is smoothed away from edges (it suppresses pixel noise before the
@@ -116,6 +127,8 @@ class Parameters:
     descent_steps: int = _D["descent_steps"]
     descent: str = _D["descent"]
     stop: str = _D["stop"]
+    h0: str = _D["h0"]
+    h0_scale: float = _D["h0_scale"]
     gtol: float = _D["gtol"]
     ftol: float = _D["ftol"]
     threshold: float = _D["threshold"]
@@ -130,6 +143,9 @@ class Parameters:
     monitor_output: int = _D["monitor_output"]
     figures: bool = _D["figures"]
     bench: bool = _D["bench"]
+    overwrite: bool = _D["overwrite"]
+    quiet: bool = _D["quiet"]
+    memory_check: bool = _D["memory_check"]
     seg_alpha: float = _D["seg_alpha"]
     seg_beta: float = _D["seg_beta"]
     seg_nu: float = _D["seg_nu"]
@@ -150,6 +166,8 @@ class Parameters:
 
     def segmentation(self) -> SegmentationParameters:
         """The weights and limits of the grey-image segmentation (``-seg_*``)."""
+        from .solvers.segmentation import SegmentationParameters
+
         return SegmentationParameters(alpha=self.seg_alpha, beta=self.seg_beta, nu=self.seg_nu,
                                       k=self.seg_k, iterations=self.seg_iterations,
                                       tol=self.seg_tol)
@@ -212,7 +230,7 @@ class Parameters:
         self.segmentation().validate()
 
 
-def _get(opts: PETSc.Options, name: str, kind, default):
+def _get(opts, name: str, kind, default):
     if not opts.hasName(name):
         return default
     raw = opts.getString(name, "")
@@ -236,6 +254,8 @@ def _get(opts: PETSc.Options, name: str, kind, default):
 
 def read_parameters(files: Optional[list] = None) -> Parameters:
     """Parameters from the options database; ``files`` are inputs from the command line."""
+    from petsc4py import PETSc
+
     opts = PETSc.Options()
     values = {name: _get(opts, name, kind, default) for name, kind, default, _ in OPTIONS}
     if files:
@@ -260,6 +280,7 @@ def usage() -> str:
     """The usage text of ``-help``."""
     lines = [
         "usage: python -m petscavg [FILE ...] [-options_file FILE] [-option value ...]",
+        "(input files may also come after or between the options)",
         "",
         "Nonlinear elastic shape average of 2D or 3D shapes (Rumpf & Wirth 2009).",
         "Inputs: files (images: png gif tif bmp pgm jpg; volumes: nii nii.gz npy npz h5;",
@@ -278,3 +299,96 @@ def usage() -> str:
         "summary.json; see README.md for the layout.",
     ]
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Option names: every option of the database must be heard
+
+# the prefixes of the solvers' own PETSc options (phase field, deformations, Riesz map,
+# segmentation)
+SOLVER_PREFIXES = ("v_", "phi_", "riesz_", "seg_")
+
+# PETSc's options for any program (those ``-help`` lists at PetscInitialize, 3.18 to 3.22, and
+# a few more that it reads at start or at the end)
+PETSC_GENERIC = frozenset("""
+help version options_file options_file_yaml options_string_yaml options_left options_monitor
+options_monitor_cancel options_view options_suppress_deprecated_warnings prefix_push prefix_pop
+skip_petscrc log_view log_view_memory log_view_gpu_time log_trace log_exclude log_all log
+log_mpe log_perfstubs log_nvtx log_sync log_summary info info_exclude malloc malloc_debug
+malloc_dump malloc_view malloc_view_threshold malloc_info malloc_test malloc_requested_size
+malloc_coalesce malloc_hbw malloc_log memory_view check_pointer_intensity fp_trap
+on_error_abort on_error_attach_debugger on_error_emacs on_error_mpiabort start_in_debugger
+stop_for_debugger debugger_ranks debugger_nodes debugger_pause no_signal_handler
+mpi_return_on_error get_total_flops petsc_sleep display nox nox_warning x_virtual geometry tmp
+shared_tmp not_shared_tmp objects_dump use_gpu_aware_mpi history device_enable device_select
+device_view device_view_host default_device_type root_device_context_device_type
+root_device_context_stream_type
+""".split())
+
+# families of PETSc options taken whole (viewers and accelerator set-up)
+PETSC_GENERIC_PREFIXES = ("viewer_", "device_", "cuda_", "hip_", "sycl_", "kokkos_", "saws_",
+                          "draw_")
+
+# options that PETSc reads without listing them in a solver's -help (at the end of a solve)
+_UNLISTED = {"ksp_": ("ksp_view", "ksp_converged_reason", "ksp_view_pre"),
+             "tao_": ("tao_view", "tao_converged_reason")}
+
+
+def option_kinds() -> dict:
+    """Name -> type of every option of the table (``bool`` options are flags)."""
+    return {name: kind for name, kind, _, _ in OPTIONS}
+
+
+def _normal(name: str) -> str:
+    """A solver option's name with its multigrid level number dropped
+    (``riesz_mg_levels_3_ksp_type`` -> ``riesz_mg_levels_ksp_type``, also a PCMG option)."""
+    return re.sub(r"mg_levels_\d+_", "mg_levels_", name)
+
+
+def solver_candidates(listed) -> set:
+    """The names of the solvers' options (``listed``: those their ``-help`` printed), with the
+    forms of :func:`_normal` and the options PETSc reads without listing them."""
+    out = {_normal(n) for n in listed}
+    for name in list(out):
+        for tail, extra in _UNLISTED.items():
+            if name.endswith(tail + "type"):
+                head = name[: -len(tail + "type")]
+                out.update(head + e for e in extra)
+    return out
+
+
+def check_option_names(names, listed=None) -> tuple[list, list]:
+    """Check the names of the options database (without the dash) against the table, PETSc's
+    generic options and ``listed``, the options the solvers accept (their ``-help``; None: not
+    known yet).
+
+    Returns (errors, unverified): ``errors`` describe the unknown names with the nearest valid
+    ones, ``unverified`` are solver-prefixed names that the solvers did not list but that
+    resemble none of their options (PETSc may still read them; the run warns at the end if
+    it never did).  Not collective."""
+    table = set(option_kinds())
+    solver = solver_candidates(listed or ())
+    errors, unverified = [], []
+    for name in sorted(set(names)):
+        if name in table or name in PETSC_GENERIC or name.startswith(PETSC_GENERIC_PREFIXES):
+            continue
+        if name.startswith(SOLVER_PREFIXES):
+            if listed is None or _normal(name) in solver:
+                continue
+            near = difflib.get_close_matches(_normal(name), sorted(solver), n=3, cutoff=0.85)
+            if not near:
+                unverified.append(name)
+                continue
+        else:
+            pool = sorted(table | PETSC_GENERIC | solver)
+            near = difflib.get_close_matches(name, pool, n=3, cutoff=0.6)
+        hint = f" (did you mean {' or '.join('-' + n for n in near)}?)" if near else ""
+        errors.append(f"-{name}{hint}")
+    return errors, unverified
+
+
+def unknown_options_message(errors: list) -> str:
+    """One line naming the unknown options."""
+    what = "unknown option" if len(errors) == 1 else "unknown options"
+    return (f"{what} {', '.join(errors)}; python -m petscavg -help lists the options; solver "
+            f"options take the prefixes {', '.join('-' + p for p in SOLVER_PREFIXES)}")

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import UserError
 from .paths import one_line
-from .sources import Source, intensity_threshold, own_raster, raster_source, reversal, select_labels, threshold_intensity
+from .sources import Source, check_finite, intensity_threshold, own_raster, raster_source, reversal, select_labels, threshold_intensity
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +45,9 @@ def read_image(path: str, labels: Optional[np.ndarray], threshold: Optional[floa
         raise UserError(f"{path}: not a readable image") from None
     except (OSError, ValueError, SyntaxError) as err:
         raise UserError(f"{path}: cannot read the image ({one_line(err)})") from None
+    check_finite(path, grey)
+    if alpha is not None:
+        check_finite(path, alpha)
     if frames_count > 1:
         logger.warning("%s: the image has %d frames; only the first is read", path, frames_count)
     if labels is not None:

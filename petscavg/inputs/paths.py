@@ -107,3 +107,5 @@ def check_file(path: str) -> None:
         raise UserError(f"{path}: is a folder, not a file")
     if not os.access(path, os.R_OK):
         raise UserError(f"{path}: permission denied")
+    if os.path.isfile(path) and os.path.getsize(path) == 0:
+        raise UserError(f"{path}: the file is empty")

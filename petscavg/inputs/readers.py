@@ -70,7 +70,7 @@ from ..errors import UserError
 from . import placement as frames
 from .grey import GreyShape
 from .shapes import MaskShape
-from .paths import ARRAY_SUFFIXES, GIFTI_SUFFIXES, IMAGE_SUFFIXES, NIFTI_SUFFIXES, check_file, split_dataset, file_suffix
+from .paths import ARRAY_SUFFIXES, GIFTI_SUFFIXES, IMAGE_SUFFIXES, NIFTI_SUFFIXES, check_file, split_dataset, file_suffix, one_line
 from .sources import Source, keep_largest_components, parse_labels, reversal
 from .images import read_image
 from .volumes import read_array, read_nifti
@@ -176,7 +176,15 @@ def read_shapes(paths: list[str], *, resolution: int, margin: float = 0.1,
 
     sources: list[Source] = []
     for path in paths:
-        source = _read_source(path, labels, threshold, int(components), dim, grey=bool(grey))
+        try:
+            source = _read_source(path, labels, threshold, int(components), dim,
+                                  grey=bool(grey))
+        except UserError:
+            raise
+        except MemoryError:
+            raise UserError(f"{path}: too large to read into memory") from None
+        except Exception as err:  # a damaged file may fail anywhere in a library
+            raise UserError(f"{path}: cannot read the file ({one_line(err)})") from None
         if grey and source.grey is None:
             logger.warning("%s: grey values are kept for images only; read as a mask", path)
         if dim is not None and source.dim != dim:

@@ -49,6 +49,21 @@ class Source:
         return self.points is not None
 
 
+def check_finite(path: str, values: np.ndarray) -> None:
+    """UserError for complex values, NaN or infinities (which no threshold or label
+    selection can place inside or outside)."""
+    if np.iscomplexobj(values):
+        raise UserError(f"{path}: the array holds complex values, not real numbers")
+    if values.size == 0:
+        raise UserError(f"{path}: the array is empty (shape {values.shape})")
+    if np.issubdtype(values.dtype, np.floating):
+        bad = values.size - int(np.count_nonzero(np.isfinite(values)))
+        if bad:
+            nan = int(np.count_nonzero(np.isnan(values)))
+            raise UserError(f"{path}: {bad} of {values.size} values are not finite "
+                            f"({nan} NaN, {bad - nan} infinite)")
+
+
 def parse_labels(label: str) -> Optional[np.ndarray]:
     """None for "nonzero", else the label values of a comma list."""
     if label.strip().lower() == "nonzero":

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import UserError
 from .paths import one_line, file_suffix
-from .sources import Source, own_raster, raster_source, reversal, select_labels, threshold_intensity
+from .sources import Source, check_finite, own_raster, raster_source, reversal, select_labels, threshold_intensity
 
 
 def read_nifti(path: str, labels: Optional[np.ndarray], threshold: Optional[float],
@@ -43,6 +43,7 @@ def _volume_mask(path: str, values: np.ndarray, labels: Optional[np.ndarray],
                  threshold: Optional[float]) -> tuple[np.ndarray, str]:
     if not (np.issubdtype(values.dtype, np.number) or values.dtype == bool):
         raise UserError(f"{path}: the array holds {values.dtype} values, not numbers")
+    check_finite(path, values)
     if threshold is not None:
         return threshold_intensity(path, values.astype(float), threshold, border_rule=False), \
             "thresholding"
@@ -71,6 +72,9 @@ def read_array(path: str, key: Optional[str], labels: Optional[np.ndarray],
     except MemoryError:
         raise
     except Exception as err:
+        if "pickle" in str(err).lower() or "object arrays" in str(err).lower():
+            raise UserError(f"{shown}: holds pickled Python objects, not an array of numbers "
+                            "(pickles are not loaded)") from None
         raise UserError(f"{shown}: cannot read the array ({one_line(err)})") from None
     values = np.asarray(values)
     if dim is not None and values.ndim > dim:

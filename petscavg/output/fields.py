@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import h5py
 import numpy as np
@@ -26,7 +27,7 @@ from petsc4py import PETSc
 
 from ..grid.level import Level
 from ..model.diagnostics import LevelFields
-from .atomic import partial_name, write_text
+from .atomic import PARTIAL_PREFIX, partial_name, write_text
 
 
 class LevelWriter:
@@ -208,3 +209,82 @@ def write_summary(path: str, summary: dict, comm) -> None:
     if comm.rank == 0:
         write_text(path, json.dumps(summary, indent=1, default=float))
     comm.Barrier()
+
+
+# ---------------------------------------------------------------------------------------------
+# The output folder: created and checked before a run, never holding another run's files
+
+# every file a run writes in its output folder (this module, post/), as patterns of names
+RUN_FILES = re.compile(r"""^(?:summary\.json|petscavg\.log|monitor\.xdmf
+    |average(?:_level\d+)?\.(?:h5|xdmf)
+    |(?:inputs|deformations)(?:_\d+)?\.png|(?:average|energy|surfaces)\.png|surfaces\.json
+    |average_surface\.(?:stl|ply|vtu)|input_\d+_surface\.vtu|input_frame_\d+\.h5
+    |average_mask(?:_prob)?\.nii\.gz|deformed_mask_\d+\.nii\.gz
+    |""" + re.escape(PARTIAL_PREFIX) + r""".+)$""", re.VERBOSE)
+# the files of -monitor_output, in their subfolder
+MONITOR_FILES = re.compile(r"^(?:step_\d+\.h5|" + re.escape(PARTIAL_PREFIX) + r".+)$")
+# left by a run that failed before it wrote any result
+LEFTOVERS = re.compile(r"^(?:petscavg\.log|" + re.escape(PARTIAL_PREFIX) + r".+)$")
+
+
+def make_outdir(outdir: str) -> None:
+    """Create the output folder (and its parents); OSError if impossible.  Not collective."""
+    if os.path.lexists(outdir) and not os.path.isdir(outdir):
+        raise NotADirectoryError(f"-outdir {outdir}: exists and is not a folder")
+    os.makedirs(outdir, exist_ok=True)
+
+
+def probe_outdir(outdir: str, rank: int) -> None:
+    """Write, read back and remove a small file in the output folder; OSError if this rank
+    cannot.  Not collective."""
+    probe = os.path.join(outdir, f"{PARTIAL_PREFIX}probe-{rank}-{os.getpid()}")
+    try:
+        with open(probe, "w", encoding="ascii") as f:
+            f.write("petscavg\n")
+        with open(probe, encoding="ascii") as f:
+            if f.read() != "petscavg\n":
+                raise OSError(f"{outdir}: a written file reads back differently")
+    finally:
+        if os.path.lexists(probe):
+            os.remove(probe)
+
+
+def run_files(outdir: str) -> list[str]:
+    """The files of an earlier run in the output folder (relative paths, sorted); other
+    files are not the run's and are left alone.  Not collective."""
+    found = []
+    for name in sorted(os.listdir(outdir)):
+        path = os.path.join(outdir, name)
+        if name == "monitor" and os.path.isdir(path):
+            found += [f"monitor/{n}" for n in sorted(os.listdir(path)) if MONITOR_FILES.match(n)]
+        elif RUN_FILES.match(name) and not os.path.isdir(path):
+            found.append(name)
+    return found
+
+
+def only_leftovers(files: list[str]) -> bool:
+    """Whether ``files`` (of :func:`run_files`) are only what a run that failed before writing
+    any result leaves (its log, unfinished temporary files)."""
+    return all(LEFTOVERS.match(os.path.basename(f)) for f in files)
+
+
+def describe_run(outdir: str, files: list[str]) -> str:
+    """A few words on the earlier run whose ``files`` are in the folder."""
+    try:
+        with open(os.path.join(outdir, "summary.json"), encoding="utf-8") as f:
+            summary = json.load(f)
+        state = "complete" if summary.get("complete") else "incomplete"
+        return (f"a{'n' if state == 'incomplete' else ''} {state} run of case "
+                f"'{summary.get('case', '?')}', level {summary.get('parameters', {}).get('level', '?')}")
+    except (OSError, ValueError, AttributeError):
+        shown = ", ".join(files[:3]) + (", ..." if len(files) > 3 else "")
+        return f"{len(files)} files of a run: {shown}"
+
+
+def remove_run_files(outdir: str, files: list[str]) -> None:
+    """Remove an earlier run's ``files`` (and the monitor folder once empty).  Not collective."""
+    for name in files:
+        os.remove(os.path.join(outdir, name))
+    monitor = os.path.join(outdir, "monitor")
+    if any(f.startswith("monitor/") for f in files) and not os.listdir(monitor):
+        os.rmdir(monitor)

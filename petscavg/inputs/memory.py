@@ -1,0 +1,142 @@
+"""The memory a run will need, known before it is used.
+
+The peak resident memory of one rank is estimated as
+
+    M = B + N (a_d + b_d n) / p + N r_d n
+
+with N = (2^L + 1)^d the nodes of the finest level, n the number of shapes, p the number of
+ranks: B is what Python, PETSc, MPI, numba and the libraries take before the grids exist;
+a_d + b_d n bytes per node are distributed over the ranks (the vectors and matrices of every
+level, the TAO and multigrid work vectors, the per-shape fields); r_d n bytes per node are held
+by every rank (each shape's mask raster at the working resolution, the gathers of V o Phi_i).
+
+The constants were measured (peak RSS, ``/usr/bin/time -v``) on the generated bars and cylinders
+with Debian's PETSc 3.18, ``-max_it 3 -figures 0``: 2D levels 4, 6, 7, 8 with 2 shapes,
+level 7 with 4 shapes, level 8 on 2 ranks; 3D levels 4, 5 with 2 shapes, level 5 with 4 shapes
+and on 2 ranks.  For instance 2D level 8: 428 MB measured on 1 rank, 341 MB on 2 ranks;
+3D level 5: 425 MB, 340 MB.  They are rounded up by about 10 %; the pictures and surfaces that
+rank 0 draws afterwards, and large source images, are not counted.
+
+Not collective: pure Python (plus ``/proc`` and the cgroup files for what is available).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Optional
+
+import numpy as np
+
+from .paths import ARRAY_SUFFIXES, IMAGE_SUFFIXES, file_suffix, split_dataset
+
+# B (MB)
+BASE_MB = 250.0
+# bytes per node of the finest level: a_d, b_d (distributed), r_d (on every rank), per d
+PER_NODE = {2: (1900.0, 580.0, 260.0), 3: (3800.0, 770.0, 450.0)}
+
+
+def nodes(level: int, dim: int) -> int:
+    """Nodes of the finest level."""
+    return (2**level + 1) ** dim
+
+
+def estimate_mb(level: int, dim: int, n_shapes: int, ranks: int) -> float:
+    """Estimated peak resident memory of one rank (MB)."""
+    a, b, r = PER_NODE[dim]
+    n = nodes(level, dim)
+    return BASE_MB + n * ((a + b * n_shapes) / max(ranks, 1) + r * n_shapes) / 2**20
+
+
+def _read_number(path: str) -> Optional[int]:
+    try:
+        with open(path, encoding="ascii") as f:
+            text = f.read().strip()
+    except (OSError, UnicodeDecodeError):
+        return None
+    return int(text) if text.isdigit() else None
+
+
+def _cgroup_available_bytes() -> Optional[int]:
+    """What the memory cgroup of this process still allows (v2 or v1), None if unlimited."""
+    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
+                                    "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        limit = _read_number(limit_file)
+        if limit is None or limit >= 1 << 60:
+            continue
+        usage = _read_number(usage_file) or 0
+        # the page cache counts in the usage but is given back under pressure
+        stat = os.path.join(os.path.dirname(limit_file), "memory.stat")
+        try:
+            with open(stat, encoding="ascii") as f:
+                fields = dict(line.split()[:2] for line in f if len(line.split()) >= 2)
+            usage -= int(fields.get("inactive_file", fields.get("total_inactive_file", 0)))
+        except (OSError, ValueError):
+            pass
+        return max(limit - max(usage, 0), 0)
+    return None
+
+
+def available_mb() -> Optional[float]:
+    """Memory available for new processes on this machine (MB): MemAvailable of
+    /proc/meminfo, or less if the cgroup of this process is limited.  None if unknown."""
+    found = []
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    found.append(int(line.split()[1]) * 1024)
+    except (OSError, ValueError, IndexError):
+        pass
+    limited = _cgroup_available_bytes()
+    if limited is not None:
+        found.append(limited)
+    return min(found) / 2**20 if found else None
+
+
+def _array_ndim(path: str) -> Optional[int]:
+    """Dimensions (without singleton axes) of the array of a .npy or HDF5 input, read from
+    its header only; None when that fails (the reader reports the file)."""
+    file, key = split_dataset(path)
+    try:
+        if file_suffix(file) == ".npy":
+            shape = np.load(file, mmap_mode="r", allow_pickle=False).shape
+        elif file_suffix(file) in (".h5", ".hdf5"):
+            import h5py
+
+            with h5py.File(file, "r", driver=None) as f:
+                if key is None:
+                    found: list = []
+                    f.visititems(lambda name, obj: found.append(obj.shape)
+                                 if isinstance(obj, h5py.Dataset) and not found else None)
+                    shape = found[0]
+                else:
+                    shape = f[key].shape
+        else:
+            return None
+    except Exception:  # noqa: BLE001 - any damage is the reader's to report
+        return None
+    return sum(1 for s in shape if s > 1)
+
+
+def input_dimension(paths: list[str]) -> Optional[int]:
+    """The largest dimension the input files will have, guessed from their suffixes (and
+    array headers) without reading them; None if unknown."""
+    dims = []
+    for path in paths:
+        suffix = file_suffix(split_dataset(path)[0])
+        if suffix in IMAGE_SUFFIXES:
+            dims.append(2)
+        elif suffix in ARRAY_SUFFIXES:
+            ndim = _array_ndim(path)
+            if ndim in (2, 3):
+                dims.append(ndim)
+        else:
+            dims.append(3)  # NIfTI volumes and surface meshes
+    return max(dims) if dims else None
+
+
+def describe(mb: float) -> str:
+    """``812 MB`` or ``3.4 GB``."""
+    return f"{mb / 1024:.1f} GB" if mb >= 1024 else f"{math.ceil(mb)} MB"
