@@ -49,6 +49,8 @@ def read_mesh(path: str) -> Source:
     except Exception as err:  # meshio raises ReadError, ValueError, KeyError, ... on bad files
         raise UserError(f"{path}: cannot read the mesh ({one_line(err)})") from None
     points = np.asarray(points, dtype=float)
+    if points.size == 0:
+        raise UserError(f"{path}: the mesh has no points")
     if points.ndim != 2 or points.shape[1] != 3:
         raise UserError(f"{path}: the mesh points must be 3D (got shape {points.shape})")
     if triangles.size == 0:
@@ -56,6 +58,9 @@ def read_mesh(path: str) -> Source:
         raise UserError(f"{path}: the mesh has no triangles (cell types: {kinds})")
     if not np.all(np.isfinite(points)):
         raise UserError(f"{path}: the mesh has non-finite point coordinates")
+    if triangles.min() < 0 or triangles.max() >= points.shape[0]:
+        raise UserError(f"{path}: the mesh's triangles name points it does not have "
+                        f"({points.shape[0]} points; damaged file?)")
     points, triangles = _merge_points(points, triangles)
     if triangles.shape[0] == 0:
         raise UserError(f"{path}: every triangle of the mesh is degenerate")
@@ -68,10 +73,42 @@ def read_mesh(path: str) -> Source:
     return Source(path=path, dim=3, units=units, points=points, triangles=triangles)
 
 
+def _check_off(path: str) -> None:
+    """meshio's OFF reader looks for the counts line forever in a file that ends before it:
+    UserError for such a file."""
+    with open(path, "rb") as f:
+        lines = f.read().splitlines()
+    for line in lines[1:]:
+        line = line.strip()
+        if line and not line.startswith(b"#"):
+            return
+    raise UserError(f"{path}: the OFF file ends before its vertex and face counts (truncated)")
+
+
+def _check_binary_stl(path: str) -> None:
+    """A binary STL (one not starting with ``solid``) has 84 bytes and 50 per triangle:
+    UserError for a shorter one (meshio would try to read it as text)."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        head = f.read(84)
+    if head[:5].lower() == b"solid" or len(head) < 84:
+        if len(head) < 84 and head[:5].lower() != b"solid":
+            raise UserError(f"{path}: too short for an STL file ({size} bytes)")
+        return
+    count = int.from_bytes(head[80:84], "little")
+    if size < 84 + 50 * count:
+        raise UserError(f"{path}: a binary STL file of {count} triangles has "
+                        f"{84 + 50 * count} bytes, this one {size} (truncated or damaged)")
+
+
 def _meshio_read(path: str):
     """meshio.read, with its messages captured: on a bad file it prints and calls sys.exit."""
     import meshio
 
+    if file_suffix(path) == ".off":
+        _check_off(path)
+    if file_suffix(path) == ".stl":
+        _check_binary_stl(path)
     said = io.StringIO()
     try:
         with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):

@@ -5,6 +5,7 @@ Volumes are label maps, or grey volumes thresholded like images.  Not collective
 
 from __future__ import annotations
 
+import os
 from typing import Optional
 
 import numpy as np
@@ -54,6 +55,7 @@ def read_array(path: str, key: Optional[str], labels: Optional[np.ndarray],
                 threshold: Optional[float], components: int, dim: Optional[int]) -> Source:
     shown = f"{path}:{key}" if key else path
     suffix = file_suffix(path)
+    _check_magic(shown, path, suffix)
     try:
         if suffix == ".npy":
             values = np.load(path, allow_pickle=False)
@@ -87,6 +89,23 @@ def read_array(path: str, key: Optional[str], labels: Optional[np.ndarray],
     source = raster_source(shown, mask, reversal(values.ndim), np.zeros(values.ndim), "voxel",
                             components, what)
     return own_raster(source, values.shape, np.eye(values.ndim + 1))
+
+
+# what the files of each array format start with
+_MAGIC = {".npy": (b"\x93NUMPY", "a .npy file"), ".npz": (b"PK", "a .npz archive"),
+          ".h5": (b"\x89HDF\r\n\x1a\n", "an HDF5 file"),
+          ".hdf5": (b"\x89HDF\r\n\x1a\n", "an HDF5 file")}
+
+
+def _check_magic(shown: str, path: str, suffix: str) -> None:
+    """UserError for a file that does not start as its format's files do (numpy would take
+    any other .npy or .npz file for a pickle).  HDF5 files may also have a user block of
+    512 bytes or more before the signature: then the check is left to h5py."""
+    magic, what = _MAGIC[suffix]
+    with open(path, "rb") as f:
+        head = f.read(len(magic))
+    if head != magic and not (suffix in (".h5", ".hdf5") and os.path.getsize(path) >= 512):
+        raise UserError(f"{shown}: not {what} (it does not start as one)")
 
 
 def _read_hdf5(path: str, key: Optional[str]) -> np.ndarray:
