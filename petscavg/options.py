@@ -45,12 +45,12 @@ OPTIONS = [
     ("weights", str, "", "comma list of per-shape weights lambda_i (normalised; default 1/n)"),
     ("eps_factor", float, 1.0, "phase-field width eps = C h on each level (C)"),
     ("sigma", float, 0.05, "smoothing length sigma of the H1 metric (7.4), in units of Omega"),
-    ("descent_steps", int, 5, "deformation descent steps per shape and alternation (K)"),
+    ("descent_steps", int, 2, "deformation descent steps per shape and alternation (K)"),
     ("descent", str, "lmvm",
      "lmvm: the paper's alternation (V solve, then TAO LMVM per shape); sd: the alternation "
      "with the paper's preconditioned steepest descent; reduced: one TAO LMVM over all "
      "deformations of the reduced energy min_V E (V solved in every evaluation)"),
-    ("h0", str, "metric", "initial Hessian of the LMVM descent: metric (the H1 metric R of (7.4)) "
+    ("h0", str, "elastic", "initial Hessian of the LMVM descent: metric (the H1 metric R of (7.4)) "
      "or elastic (R scaled by -h0_scale plus the elastic stiffness and the Gauss-Newton "
      "mismatch term at the identity)"),
     ("h0_scale", float, 1.0, "weight of the metric R in -h0 elastic"),
@@ -58,7 +58,7 @@ OPTIONS = [
      "(the paper's: the change of (V, Phi_i) below -threshold twice)"),
     ("gtol", float, 1e-2, "converged when sqrt(g^T R^-1 g) of dE/du at the optimal V has fallen "
      "by this factor from its largest value on the level (and -ftol holds)"),
-    ("ftol", float, 1e-7, "... and the relative energy decrease of the last step "
+    ("ftol", float, 1e-6, "... and the relative energy decrease of the last step "
      "is below this"),
     ("threshold", float, 2e-4, "-stop change: stop a level when the change of (V, Phi_i) is below "
      "this (the paper's criterion)"),
@@ -204,6 +204,10 @@ class Parameters:
                             "expected object or homogeneous")
         if self.descent not in ("reduced", "lmvm", "sd"):
             raise UserError(f"-descent {self.descent}: expected reduced, lmvm or sd")
+        if self.h0 not in ("metric", "elastic"):
+            raise UserError(f"-h0 {self.h0}: expected metric or elastic")
+        if not self.h0_scale > 0:
+            raise UserError(f"-h0_scale {self.h0_scale}: must be positive")
         if self.stop not in ("gradient", "change"):
             raise UserError(f"-stop {self.stop}: expected gradient or change")
         if not 0 < self.gtol < 1:

@@ -96,3 +96,81 @@ def test_same_average_on_one_and_two_ranks(tmp_path):
         assert np.max(np.abs(f1[key] - f2[key])) < 1e-9, key
     assert len(e1) == len(e2)
     assert np.max(np.abs(np.array(e1) - np.array(e2)) / np.array(e1)) < 1e-10
+
+
+@pytest.mark.parametrize("p, expected", [(4.0, 8.0 + 8.0), (2.0, 2.0 + 8.0)])
+def test_stretch_modulus_of_the_density(p, expected):
+    """d^2/dt^2 W(I + t e1 e1^T) at 0 is 8 a1 + 8 a3 for p = 4, 2 a1 + 8 a3 for p = 2
+    (r = s = 2: Gamma''(1) = s (s + 1) + r (r - 1) = 8), in 2D as in 3D."""
+    for dim in (2, 3):
+        problem, lev, _ = small_problem(dim=dim, level=4, a1=1.0, a2=0.0, a3=1.0, p=p)
+        assert problem.stretch_modulus() == pytest.approx(expected, rel=1e-5)
+        problem.destroy()
+        lev.destroy()
+
+
+@pytest.mark.mpi
+def test_remembered_evaluation_is_the_evaluation():
+    """The energy remembered for (u, V) is returned only for that same (u, V): a change of u
+    in place, or of V, is evaluated again and equals a fresh evaluation."""
+    from problems import smooth_displacement, smooth_scalar
+
+    problem, lev, _ = small_problem(dim=2, level=4)
+    fresh, _, _ = small_problem(dim=2, level=4)
+    V = smooth_scalar(lev)
+    u = smooth_displacement(lev, 0.2 * lev.h)
+    g, g_fresh = lev.dav.createGlobalVec(), lev.dav.createGlobalVec()
+    first = problem.shape_energy(1, u, V, grad=g)
+    again = problem.shape_energy(1, u, V)
+    assert again == first and problem.evaluations == 1
+    previous = first
+    for change in (lambda: u.scale(1.5), lambda: V.scale(0.9)):  # in place: same Vec objects
+        change()
+        terms = problem.shape_energy(1, u, V, grad=g)
+        assert terms == fresh.shape_energy(1, u, V, grad=g_fresh) and terms != previous
+        g.axpy(-1.0, g_fresh)
+        assert g.norm() == 0.0
+        previous = terms
+    assert problem.evaluations == 3
+    for obj in (V, u, g, g_fresh):
+        obj.destroy()
+    problem.destroy()
+    fresh.destroy()
+    lev.destroy()
+
+
+def _final(out):
+    s = _summary(out)
+    return s["levels"][-1]
+
+
+def test_elastic_initial_hessian_converges_where_the_metric_stalls(tmp_path):
+    """One level of the bars (33^2) from the identity, the same budget of alternations: the
+    LMVM descent whose initial Hessian models the elastic stiffness and the mismatch reaches
+    the stopping test; the metric alone (the paper's H1 Riesz map) does not, and ends at a
+    higher energy."""
+    one = ["-level", "5", "-coarse_level", "5", "-figures", "0", "-max_it", "150"]
+    lv = {}
+    for h0 in ("elastic", "metric"):
+        result = run_cli([*one, "-h0", h0, "-outdir", str(tmp_path / h0)], timeout=300)
+        assert result.returncode == 0, result.stderr
+        lv[h0] = _final(tmp_path / h0)
+    assert lv["elastic"]["reason"] == "CONVERGED_GRADIENT", lv["elastic"]
+    assert lv["metric"]["reason"] == "DIVERGED_MAXITS", lv["metric"]
+    assert lv["elastic"]["final_energy"] < lv["metric"]["final_energy"]
+    norms = {k: v["gradient_norms"] for k, v in lv.items()}
+    assert norms["elastic"][-1] / max(norms["elastic"]) < 0.1 * norms["metric"][-1] / max(
+        norms["metric"])
+
+
+def test_default_example_converges_on_every_level(tmp_path):
+    """The default bars at 65^2 with the default solver: every level meets the stopping
+    test, and the deformations stay fold-free."""
+    result = run_cli(["-level", "6", "-figures", "0", "-outdir", str(tmp_path)], timeout=600)
+    assert result.returncode == 0, result.stderr
+    s = _summary(tmp_path)
+    assert s["converged"] is True, [(lv["level"], lv["reason"]) for lv in s["levels"]]
+    for lv in s["levels"]:
+        assert lv["reason"] == "CONVERGED_GRADIENT"
+        assert min(lv["min_det"]) > 0.5
+    assert "not converged" not in result.stdout

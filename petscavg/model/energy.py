@@ -26,7 +26,8 @@ from petsc4py import PETSc
 from .composition import BoxGather
 from ..grid.level import Level
 from ..kernels import assembly
-from ..kernels.fem import cell_values, min_corner_det
+from ..kernels.elasticity import density
+from ..kernels.fem import cell_values, gradient_norm2, min_corner_det
 from ..kernels.quadrature import corners, q1_basis
 
 
@@ -76,9 +77,11 @@ class LevelProblem:
         self.material = (params.a1, params.a2, params.a3, params.p, params.q, params.r,
                          params.s)
         self.weights = np.asarray(params.weights_for(self.n_shapes))
-        self.va, self.vb, self.omega = [], [], []
+        self.va, self.vb, self.omega, self.edge2 = [], [], [], []
         for v_i, chi_i in zip(input_fields, mask_fields):
-            vq = cell_values(level.ghosted(v_i), level.corner, level.N)
+            vg = level.ghosted(v_i)
+            vq = cell_values(vg, level.corner, level.N)
+            self.edge2.append(gradient_norm2(vg, level.corner, level.dN))
             self.va.append((1.0 - vq) ** 2)
             self.vb.append(vq**2)
             if params.homogeneous:
@@ -87,6 +90,8 @@ class LevelProblem:
                 cq = cell_values(level.ghosted(chi_i), level.corner, level.N)
                 self.omega.append((1.0 - params.delta) * cq + params.delta)
         self.gathers = [BoxGather(level) for _ in range(self.n_shapes)]
+        self._memo: list = [None] * self.n_shapes  # [u, V, terms, gradient or None]
+        self.evaluations = 0  # of one shape's energy (computed, not remembered)
         # basis gradients at the cell corners: folds are checked there as well as at the
         # Gauss points (in 2D, det D Phi is affine on a cell: positive corners, no fold)
         _, dnc = q1_basis(corners(level.dim).astype(float))
@@ -99,6 +104,25 @@ class LevelProblem:
         self._ones.set(1.0)
         self._m1 = level.da.createGlobalVec()
         level.mass().mult(self._ones, self._m1)
+
+    def stretch_modulus(self) -> float:
+        """d^2/dt^2 W(I + t e1 e1^T) at t = 0: the stiffness of W at the identity under a
+        uniaxial stretch (8 a1 + 8 a3 for the defaults, 2 a1 + 8 a3 for p = 2)."""
+        t = 1e-3
+        F = np.repeat(np.eye(self.level.dim)[None], 3, axis=0)
+        F[:, 0, 0] += np.array([-t, 0.0, t])
+        w = density(F, self.material)
+        return float((w[0] - 2.0 * w[1] + w[2]) / t**2)
+
+    def hessian_model(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Weights (mass, stiffness) at the Gauss points of a model of the Hessian of shape i's
+        objective lambda_i W_i + gamma/n F_i at the identity: the elastic stiffness
+        lambda_i c omega_i (c the stretch modulus) and the Gauss-Newton term of the mismatch,
+        2 gamma / (n eps) (va + vb) |grad v_i|^2 (grad v o Phi_i is close to grad v_i where
+        the shapes match)."""
+        stiff = self.weights[i] * self.stretch_modulus() * self.omega[i]
+        mass = (2.0 * self.mismatch_factor / self.eps) * (self.va[i] + self.vb[i]) * self.edge2[i]
+        return mass, stiff
 
     @property
     def mismatch_factor(self) -> float:
@@ -117,7 +141,35 @@ class LevelProblem:
     def shape_energy(self, i: int, u: PETSc.Vec, V: PETSc.Vec,
                      grad: PETSc.Vec | None = None) -> ShapeEnergy:
         """W_i, F_i and min det for displacement u; if grad is given, set it to
-        d/du (lambda_i W_i + gamma/n F_i).  Collective."""
+        d/du (lambda_i W_i + gamma/n F_i).  Collective.
+
+        The last evaluation of each shape is remembered: the alternation asks again for the
+        energy where the descent ended and for the gradient where the next one starts, at
+        the same (u, V), and gets the same numbers without recomputing them."""
+        memo = self._memo[i]
+        if (memo is not None and (grad is None or memo[3] is not None)
+                and memo[0].equal(u) and memo[1].equal(V)):
+            if grad is not None:
+                memo[3].copy(grad)
+            return memo[2]
+        terms = self._shape_energy(i, u, V, grad)
+        self.evaluations += 1
+        if memo is None:
+            memo = self._memo[i] = [u.duplicate(), V.duplicate(), None, None]
+        u.copy(memo[0])
+        V.copy(memo[1])
+        memo[2] = terms
+        if grad is not None:
+            if memo[3] is None:
+                memo[3] = grad.duplicate()
+            grad.copy(memo[3])
+        elif memo[3] is not None:
+            memo[3].destroy()
+            memo[3] = None
+        return terms
+
+    def _shape_energy(self, i: int, u: PETSc.Vec, V: PETSc.Vec,
+                      grad: PETSc.Vec | None) -> ShapeEnergy:
         lev = self.level
         ug = lev.ghosted(u, dof=lev.dim)
         vbox, lo, shape = self._box_values(i, ug, V)
@@ -230,5 +282,8 @@ class LevelProblem:
     def destroy(self) -> None:
         for g in self.gathers:
             g.destroy()
+        for memo in self._memo:
+            for vec in (memo or [])[:2] + ([memo[3]] if memo and memo[3] else []):
+                vec.destroy()
         for obj in (self.length_matrix, self._ones, self._m1):
             obj.destroy()

@@ -1,13 +1,28 @@
 """The Phi-step: descent of the discrete energy in each deformation, with TAO.
 
 For shape i and fixed V, TAO (prefix ``phi_``) minimises u_i -> lambda_i W_i + gamma/n F_i with
-a line search; the objective returns the derivative (a dual vector) and the H1 Riesz map of
-(7.4) turns it into a direction:
+a line search; the objective returns the derivative (a dual vector), and an SPD operator H_i
+turns it into a direction:
 
-* ``-descent lmvm`` (default): TAO LMVM with the Riesz map as initial Hessian (its inverse is
-  applied by the ``riesz_`` KSP through a PCPYTHON);
-* ``-descent sd``: the paper's preconditioned steepest descent (7.3) with its Armijo step
-  control (halve tau on failure, double it while the condition holds), for comparison.
+* ``-h0 elastic`` (default): H_i = R + K[lambda_i c omega_i] + M[2 gamma/(n eps) (va + vb)
+  |grad v_i|^2], the H1 metric R = M + sigma^2/2 K of (7.4) plus a model of the Hessian of the
+  objective at the identity: the elastic stiffness (c the stretch modulus of W, omega_i the
+  material weight, 1 in the object and delta outside) and the Gauss-Newton term of the
+  mismatch.  R alone is a poor model where the material is stiff: the direction R^-1 dE then
+  concentrates where the stress does, the energy along it follows its slope only for moves below 1e-4 h,
+  and the line searches stall (measured on the bars' 17^2 and 33^2 levels).
+* ``-h0 metric``: H_i = R, the paper's choice.
+
+Each H_i is one assembled scalar operator per shape, applied component by component and
+inverted by one PCMG V-cycle (``RieszMap``).  The descent:
+
+* ``-descent lmvm`` (default): TAO LMVM with H_i as initial Hessian (its inverse is applied
+  through a PCPYTHON);
+* ``-descent sd``: the paper's preconditioned steepest descent (7.3), u -= tau H_i^-1 dE,
+  with its Armijo step control (halve tau on failure, double it while the condition holds);
+  with ``-h0 metric`` it is exactly the paper's scheme.
+
+The stopping test always measures the gradient in the metric R.
 
 det D Phi <= 0 is infinite energy: the Armijo line search (default ``-phi_tao_ls_type armijo``)
 backs off from it and never accepts a fold.  Each shape keeps a step scale tau_i, the paper's
@@ -69,7 +84,8 @@ class DeformationSolver:
 
     prefix = "phi_"
 
-    def __init__(self, problem: LevelProblem, riesz: RieszMap, steps: int, method: str):
+    def __init__(self, problem: LevelProblem, riesz: RieszMap, steps: int, method: str,
+                 h0: str = "metric", h0_scale: float = 1.0):
         self.problem = problem
         self.riesz = riesz
         lev = problem.level
@@ -88,8 +104,17 @@ class DeformationSolver:
         self.recycle = PETSc.Options().getBool(self.prefix + "tao_lmvm_recycle", True)
         self.descents = [0] * problem.n_shapes
         self.taos = []
+        # the initial Hessian of each shape: the metric R, or R scaled plus a model of the
+        # energy's Hessian at the identity (elastic stiffness, Gauss-Newton mismatch)
+        self.h0 = [riesz] * problem.n_shapes
+        if h0 == "elastic":
+            self.h0 = []
+            for i in range(problem.n_shapes):
+                mass, stiff = problem.hessian_model(i)
+                self.h0.append(RieszMap(lev, riesz.sigma, scale=h0_scale, mass_weight=mass,
+                                        stiff_weight=stiff))
         if method != "sd":
-            for _ in range(problem.n_shapes):
+            for i in range(problem.n_shapes):
                 tao = PETSc.TAO().create(comm=lev.comm)
                 tao.setOptionsPrefix(self.prefix)
                 tao.setType("lmvm")
@@ -98,7 +123,7 @@ class DeformationSolver:
                 tao.setTolerances(gatol=0.0, grtol=0.0, gttol=0.0)
                 tao.setMonitor(self._monitor)
                 tao.setSolution(self._x)
-                configure_lmvm(tao, self.prefix, riesz.matrix, RieszPC(riesz),
+                configure_lmvm(tao, self.prefix, self.h0[i].matrix, RieszPC(self.h0[i]),
                                {"tao_lmvm_recycle": "true" if self.recycle else "false"})
                 self.taos.append(tao)
 
@@ -123,7 +148,7 @@ class DeformationSolver:
         """A step whose first trial moves points by about h/2 (resolution independent)."""
         self.problem.shape_energy(i, u, V, grad=self.gradient)
         direction = self.gradient.duplicate()
-        self.riesz.apply(self.gradient, direction)
+        self.h0[i].apply(self.gradient, direction)
         largest = direction.norm(PETSc.NormType.INFINITY)
         direction.destroy()
         return 0.5 * self.problem.level.h / largest if largest > 0 else 1.0
@@ -132,7 +157,8 @@ class DeformationSolver:
         """sqrt(sum_i g_i^T R^-1 g_i) of g_i = d/du_i (lambda_i W_i + gamma/n F_i) at V.
 
         With V = V*(u) this is the H1 dual norm of the derivative of the reduced energy
-        min_V E, the measure of the stopping test.  Collective."""
+        min_V E, the measure of the stopping test (always in the metric R, whatever the
+        descent's initial Hessian).  Collective."""
         direction = self.gradient.duplicate()
         total = 0.0
         for i, u in enumerate(us):
@@ -197,7 +223,7 @@ class DeformationSolver:
             return math.isfinite(value) and energy - value >= 0.25 * t * slope
 
         for _ in range(self.steps):
-            self.riesz.apply(self.gradient, direction)
+            self.h0[i].apply(self.gradient, direction)
             slope = self.gradient.dot(direction)
             if not slope > 0:
                 reason = "CONVERGED_GRADIENT"
@@ -225,5 +251,8 @@ class DeformationSolver:
     def destroy(self) -> None:
         for tao in self.taos:
             tao.destroy()
+        for h0 in self.h0:
+            if h0 is not self.riesz:
+                h0.destroy()
         self.gradient.destroy()
         self._x.destroy()

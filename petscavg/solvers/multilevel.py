@@ -206,7 +206,8 @@ class Averager:
                 vsolver.destroy()
                 problem.destroy()
             return V, us, inputs, masks, summary
-        descent = DeformationSolver(problem, riesz, prm.descent_steps, prm.descent)
+        descent = DeformationSolver(problem, riesz, prm.descent_steps, prm.descent, prm.h0,
+                                    prm.h0_scale)
         nodes = level.n**level.dim
         V_old = V.duplicate()
         u_old = [u.duplicate() for u in us]
@@ -252,7 +253,7 @@ class Averager:
                     uo.aypx(-1.0, u)
                     change += _rms(uo, nodes)
                 min_det = [t.min_det for t in terms]
-                evaluations += sum(r.evaluations for r in reports)
+                evaluations = problem.evaluations
                 record = Alternation(
                     level=level.level, iteration=it, energy=energy,
                     energy_after_v=float(sum(after_v) + prm.mu * length),
@@ -347,7 +348,7 @@ class Averager:
             level=level.level, nodes=level.n, alternations=outcome.iterations,
             seconds=time.perf_counter() - t_level, converged=outcome.converged,
             final_energy=last.energy, min_det=[t.min_det for t in last.terms],
-            reason=outcome.reason, evaluations=outcome.evaluations,
+            reason=outcome.reason, evaluations=problem.evaluations,
             v_iterations=last.v_iterations,
             gradient_norms=[h.gradient_norm for h in outcome.history])
         self._report(summary, "iterations")
