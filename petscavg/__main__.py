@@ -27,9 +27,6 @@ def _find_petsc_dir() -> None:
         sys.path.append(path)
 
 
-# suffixes that make a bare argument an input file rather than the value of a PETSc option
-_MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".vtk", ".vtu", ".msh", ".mesh", ".inp",
-                  ".xdmf", ".xmf")
 # viewer specifications (``-log_view ascii:log.txt``) are values, whatever their suffix
 _VIEWER = re.compile(r"^(?:ascii|binary|draw|socket|hdf5|vtk|saws|matlab|glvis|adios|"
                      r"exodusii|cgns|mathematica|stdout|stderr|python|pythonviewer)?:")
@@ -55,6 +52,7 @@ def is_option(arg: str) -> bool:
 
 def looks_like_input(arg: str) -> bool:
     """Whether a bare argument is an input (file, list, glob or generated shape)."""
+    from .inputs.memory import MESH_SUFFIXES
     from .inputs.paths import ARRAY_SUFFIXES, GIFTI_SUFFIXES, IMAGE_SUFFIXES, NIFTI_SUFFIXES
 
     if _VIEWER.match(arg):
@@ -64,7 +62,7 @@ def looks_like_input(arg: str) -> bool:
         return True
     low = re.sub(r"\.(h5|hdf5|npz):.*$", r".\1", low)  # file.h5:/dataset
     suffixes = (IMAGE_SUFFIXES + NIFTI_SUFFIXES + ARRAY_SUFFIXES + GIFTI_SUFFIXES
-                + _MESH_SUFFIXES + (".txt",))
+                + MESH_SUFFIXES + (".txt",))
     return low.endswith(suffixes)
 
 

@@ -164,22 +164,26 @@ def solver_option_names(comm) -> list[str]:
     """The names (without the dash) of the options the solvers list with ``-help``, read from
     PETSc's help text (captured from rank 0's standard output, then sent to all).
     Collective."""
+    import io
     import tempfile
 
     libc = ctypes.CDLL(None)
     sys.stdout.flush()
+    python_out, saved_stdout = io.StringIO(), sys.stdout
     with tempfile.TemporaryFile() as tmp:
         saved = os.dup(1)
-        try:
+        try:  # PETSc prints with C stdio, or through Python's sys.stdout (newer petsc4py)
             libc.fflush(None)
             os.dup2(tmp.fileno(), 1)
+            sys.stdout = python_out
             _list_solver_options(comm)
             libc.fflush(None)
         finally:
+            sys.stdout = saved_stdout
             os.dup2(saved, 1)
             os.close(saved)
         tmp.seek(0)
-        text = tmp.read().decode("utf-8", errors="replace")
+        text = tmp.read().decode("utf-8", errors="replace") + python_out.getvalue()
     names = sorted(set(re.findall(r"(?<![\w-])-((?:v|phi|riesz|seg)_\w+)", text)))
     return comm.tompi4py().bcast(names, root=0)
 

@@ -46,11 +46,11 @@ def test_partial_names_are_what_the_check_looks_for(tmp_path):
     (["-shapes", "blob:3"], "no such file"),
     (["-descent", "newton"], "-descent newton"),
 ])
-def test_bad_input_one_line_per_rank(tmp_path, ranks, args, message):
+def test_bad_input_one_line_per_run(tmp_path, ranks, args, message):
     result = run_cli(["-outdir", str(tmp_path / "out"), *args], ranks=ranks, timeout=120)
-    assert result.returncode != 0
+    assert result.returncode == 2
     lines = [ln for ln in result.stderr.splitlines() if ln.startswith("petscavg: error:")]
-    assert len(lines) == ranks, result.stderr
+    assert len(lines) == 1, result.stderr  # rank 0 only
     assert all(message in ln for ln in lines), lines
     assert "Traceback" not in result.stderr
     assert not (tmp_path / "out" / "summary.json").exists()
@@ -152,7 +152,13 @@ def test_bad_input_files(tmp_path, ranks):
         "missing": ([str(tmp_path / "nothere.png"), good], "nothere.png"),
         "format": ([str(tmp_path / "shape.xyz"), good], "shape.xyz"),
         "mixed": ([good, str(tmp_path / "vol.npy")], "vol.npy"),
+        "nan": ([str(tmp_path / "nan.npy")] * 2, "nan.npy: 1 of 2744 values are not finite"),
+        "pickled": ([str(tmp_path / "objects.npy")] * 2, "objects.npy: holds pickled"),
     }
+    nan = np.pad(np.ones((6, 6, 6)), 4)
+    nan[0, 0, 0] = np.nan
+    np.save(tmp_path / "nan.npy", nan)
+    np.save(tmp_path / "objects.npy", np.array([{}, None]), allow_pickle=True)
     (tmp_path / "shape.xyz").write_text("1 2 3\n")
     np.save(tmp_path / "vol.npy", np.pad(np.ones((6, 6, 6)), 4))
     for name, (files, culprit) in cases.items():
@@ -160,7 +166,7 @@ def test_bad_input_files(tmp_path, ranks):
         result = run_cli([*files, "-outdir", str(out), "-level", "5"], ranks=ranks, timeout=120)
         lines = [ln for ln in result.stderr.splitlines() if ln.startswith("petscavg: error:")]
         assert result.returncode == 2, (name, result.stderr)
-        assert len(lines) == ranks and all(culprit in ln for ln in lines), (name, lines)
+        assert len(lines) == 1 and culprit in lines[0], (name, lines)
         assert "Traceback" not in result.stderr
         assert not out.exists() or not (out / "summary.json").exists()
         assert not out.exists() or leftover_partials(out) == []
@@ -238,3 +244,291 @@ def test_options_file_runs(tmp_path, path):
     for name, text in {**given, **small}.items():
         assert params[name] == _as_parameter(text, params[name]), (name, params[name], text)
     assert leftover_partials(outdir) == []
+
+
+# ---------------------------------------------------------------------------------------------
+# Runs a user can trust: every argument heard, the output folder checked first and never
+# stale, the memory known before it is used, one error line per run
+
+TINY = ["-level", "4", "-coarse_level", "4", "-max_it", "2", "-figures", "0"]
+
+
+def _error_lines(result) -> list:
+    return [ln for ln in result.stderr.splitlines() if ln.startswith("petscavg: error:")]
+
+
+def _refused(result, *words) -> str:
+    """The one error line of a refused run, which holds every one of ``words``."""
+    lines = _error_lines(result)
+    assert result.returncode == 2, result.stdout[-2000:] + result.stderr[-2000:]
+    assert len(lines) == 1, result.stderr
+    assert "Traceback" not in result.stdout + result.stderr
+    assert all(w in lines[0] for w in words), lines[0]
+    return lines[0]
+
+
+@pytest.mark.parametrize("argv, files, petsc, problems", [
+    (["-level", "5", "a.png", "b.png"], ["a.png", "b.png"], ["-level", "5"], []),
+    (["a.png", "-level", "5", "b.png"], ["a.png", "b.png"], ["-level", "5"], []),
+    # a flag takes a truth value only; then the next argument is an input
+    (["-grey", "a.png", "b.png"], ["a.png", "b.png"], ["-grey"], []),
+    (["-figures", "0", "a.png"], ["a.png"], ["-figures", "0"], []),
+    (["-bench", "yes", "a.png"], ["a.png"], ["-bench", "yes"], []),
+    # an option of the table with a value takes it whatever it looks like (numbers too)
+    (["-grey_threshold", "-1", "a.png"], ["a.png"], ["-grey_threshold", "-1"], []),
+    (["-outdir", "x.png", "a.png"], ["a.png"], ["-outdir", "x.png"], []),
+    (["-shapes", "a.png,b.png"], [], ["-shapes", "a.png,b.png"], []),
+    # PETSc's options take one value unless it looks like an input
+    (["-log_view", "a.png"], ["a.png"], ["-log_view"], []),
+    (["-log_view", "ascii:prof.txt", "a.png"], ["a.png"], ["-log_view", "ascii:prof.txt"], []),
+    (["-phi_tao_type", "bncg", "a.stl"], ["a.stl"], ["-phi_tao_type", "bncg"], []),
+    (["-v_ksp_rtol", "-1e-3", "x.nii.gz"], ["x.nii.gz"], ["-v_ksp_rtol", "-1e-3"], []),
+    (["-phi_tao_monitor", "bar:90"], ["bar:90"], ["-phi_tao_monitor"], []),
+    (["-options_file", "run.txt", "list.txt"], ["list.txt"], ["-options_file", "run.txt"], []),
+    (["--level", "5", "a.png"], ["a.png"], ["--level", "5"], []),
+    # a missing value is a mistake, found before PETSc takes the next option as one
+    (["a.png", "-level"], ["a.png"], ["-level"], ["-level: needs a value"]),
+    (["-level", "-gamma", "1"], [], ["-level", "-gamma", "1"], ["-level: needs a value"]),
+])
+def test_split_argv(argv, files, petsc, problems):
+    from petscavg.__main__ import split_argv
+
+    line = split_argv(["petscavg", *argv])
+    assert line.files == files
+    assert line.petsc_argv == ["petscavg", *petsc]
+    assert line.problems == problems
+
+
+def test_the_table_is_read_before_petsc_starts():
+    """__main__ splits the command line with the options table before PETSc is initialised:
+    importing petscavg.options must not import petsc4py.PETSc."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import petscavg.__main__, petscavg.options; "
+            "print('petsc4py.PETSc' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60)
+    assert out.stdout.strip() == "False", out.stderr
+
+
+def test_option_names_checked():
+    from petscavg.options import check_option_names
+
+    known = ["level", "outdir", "overwrite", "quiet", "memory_check", "log_view",
+             "malloc_debug", "options_file", "options_left", "viewer_binary_skip_info"]
+    assert check_option_names(known) == ([], [])
+    errors, _ = check_option_names(["levle", "gama", "zzzzzz"])
+    assert errors[0].startswith("-gama (did you mean -gamma")
+    assert errors[1].startswith("-levle (did you mean -level")
+    assert errors[2] == "-zzzzzz"
+    listed = ["phi_tao_monitor", "phi_tao_type", "v_ksp_type", "riesz_mg_levels_1_ksp_type"]
+    errors, unverified = check_option_names(
+        ["phi_tao_monitr", "v_ksp_converged_reason", "phi_tao_view", "riesz_mg_levels_7_ksp_type",
+         "riesz_mg_levels_ksp_type", "phi_tao_bnk_max_cg_its", "ksp_monitor"], listed)
+    assert errors[0].startswith("-ksp_monitor (did you mean -phi_tao_monitor")  # unprefixed
+    assert errors[1:] == ["-phi_tao_monitr (did you mean -phi_tao_monitor?)"]
+    assert unverified == ["phi_tao_bnk_max_cg_its"]  # nothing like it listed: asked at the end
+
+
+def test_solver_options_listed_silently(comm, capfd):
+    from petscavg.cli import solver_option_names
+
+    names = set(solver_option_names(comm))
+    for name in ("v_ksp_type", "v_ksp_rtol", "seg_ksp_max_it", "phi_tao_monitor",
+                 "phi_tao_ls_type", "phi_tao_lmvm_recycle", "riesz_pc_mg_galerkin",
+                 "riesz_mg_levels_1_ksp_type", "riesz_mg_coarse_ksp_type"):
+        assert name in names, name
+    assert capfd.readouterr().out == ""  # PETSc's help text was captured, not printed
+
+
+def test_never_used_asks_petsc():
+    from petsc4py import PETSc
+
+    from petscavg.cli import never_used
+
+    opts = PETSc.Options()
+    opts.setValue("phi_test_never_read", "1")
+    opts.setValue("phi_test_read", "2")
+    opts.getString("phi_test_read")
+    assert never_used(["phi_test_never_read", "phi_test_read"]) == ["phi_test_never_read"]
+
+
+@pytest.mark.parametrize("ranks", [1, 2])
+@pytest.mark.parametrize("args, words", [
+    (["-levle", "5"], ["unknown option -levle", "did you mean -level"]),
+    (["-phi_tao_monitr"], ["unknown option -phi_tao_monitr", "did you mean -phi_tao_monitor"]),
+    (["-ksp_monitor"], ["unknown option -ksp_monitor", "-v_ksp_monitor"]),
+    (["-level"], ["-level: needs a value"]),
+])
+def test_unknown_option_refused_before_any_work(tmp_path, ranks, args, words):
+    out = tmp_path / "out"
+    result = run_cli([*args, "-outdir", str(out)], ranks=ranks, timeout=120)
+    _refused(result, *words)
+    assert not out.exists()  # before the output folder, the inputs and the solvers
+
+
+@pytest.fixture(scope="module")
+def quiet_run(tmp_path_factory):
+    """Inputs after and between the options, -quiet, a solver option that nothing reads."""
+    folder = tmp_path_factory.mktemp("quiet")
+    disc = np.zeros((48, 48))
+    yy, xx = np.mgrid[:48, :48]
+    disc[(yy - 24) ** 2 + (xx - 20) ** 2 < 12**2] = 255
+    bar = np.zeros((48, 48))
+    bar[14:34, 8:40] = 255
+    a, b = _png(folder / "a.png", disc), _png(folder / "b.png", bar)
+    out = folder / "out"
+    result = run_cli([*TINY, a, "-outdir", str(out), b, "-quiet", "-v_unheard_of", "1"])
+    assert result.returncode == 0, result.stderr[-3000:]
+    return out, result, (a, b)
+
+
+def test_inputs_after_the_options(quiet_run):
+    out, _, files = quiet_run
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["parameters"]["shapes"] == ",".join(files)
+    with h5py.File(out / "average.h5", "r") as f:
+        assert [f.attrs[f"source_{i}"] for i in (0, 1)] == [os.path.abspath(p) for p in files]
+
+
+def test_quiet_terminal_full_log(quiet_run):
+    out, result, _ = quiet_run
+    said = result.stdout.splitlines()
+    assert said[-1].startswith("done in"), said
+    assert not any(ln.startswith(("L4 it", "memory:", "level 4")) for ln in said), said
+    log = (out / "petscavg.log").read_text()
+    for line in ("memory: about", "a.png: 2D raster", "L4 it   1", "level 4 (17^2)", "done in"):
+        assert line in log, line
+
+
+def test_unheard_solver_option_warned(quiet_run):
+    _, result, _ = quiet_run
+    assert "no solver read the option -v_unheard_of" in result.stdout + result.stderr
+
+
+# ---------------------------------------------------------------------------------------------
+# The output folder
+
+
+@pytest.mark.parametrize("ranks", [1, 2])
+def test_outdir_that_is_a_file(tmp_path, ranks):
+    plain = tmp_path / "passwd"
+    plain.write_text("root:x:0:0\n")
+    result = run_cli(["-outdir", str(plain), *TINY], ranks=ranks, timeout=120)
+    _refused(result, f"-outdir {plain}", "not a folder")
+    assert plain.read_text() == "root:x:0:0\n"
+
+
+@pytest.mark.parametrize("ranks", [1, 2])
+def test_outdir_not_writable(tmp_path, ranks):
+    if os.geteuid() == 0:  # root writes anywhere on a normal file system
+        place = "/proc/petscavg-test/out"
+    else:
+        (tmp_path / "ro").mkdir()
+        (tmp_path / "ro").chmod(0o555)
+        place = str(tmp_path / "ro" / "out")
+    result = run_cli(["-outdir", place, *TINY], ranks=ranks, timeout=120)
+    _refused(result, f"-outdir {place}", "cannot write there")
+
+
+def _earlier_run(tmp_path, small_runs):
+    """A copy of a complete run, with files of the kinds a run writes that this one did not
+    (more pages, a monitor series, resampled inputs) and a file of the user's."""
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(small_runs[1][0], old)
+    (old / "monitor").mkdir()
+    for name in ("deformations_3.png", "monitor/step_0007.h5", "input_frame_5.h5",
+                 "average_surface.stl", ".partial-average.h5", "notes.txt"):
+        (old / name).write_text("stale")
+    return old
+
+
+def test_outdir_of_an_earlier_run_refused(tmp_path, small_runs):
+    old = _earlier_run(tmp_path, small_runs)
+    before = sorted(str(p) for p in old.rglob("*"))
+    summary = (old / "summary.json").read_text()
+    result = run_cli(["-outdir", str(old), *TINY], timeout=120)
+    _refused(result, f"-outdir {old}", "a complete run of case 'bars2d', level 5", "-overwrite")
+    assert sorted(str(p) for p in old.rglob("*")) == before
+    assert (old / "summary.json").read_text() == summary
+
+
+def test_overwrite_removes_the_earlier_run(tmp_path, small_runs):
+    old = _earlier_run(tmp_path, small_runs)
+    result = run_cli(["-outdir", str(old), *TINY, "-overwrite"], ranks=2, timeout=180)
+    assert result.returncode == 0, result.stderr[-3000:]
+    names = sorted(p.name for p in old.iterdir())
+    assert names == ["average.h5", "average.xdmf", "average_level4.h5", "average_level4.xdmf",
+                     "notes.txt", "petscavg.log", "summary.json"], names
+    summary = json.loads((old / "summary.json").read_text())
+    assert summary["complete"] and summary["parameters"]["level"] == 4
+    assert "files of an earlier run" in (old / "petscavg.log").read_text()
+
+
+def test_failed_run_leaves_no_complete_summary(tmp_path, small_runs):
+    """A run that fails in the solver after -overwrite removed the earlier run: no
+    summary.json at all (complete or not), no results of the earlier run beside its log."""
+    old = _earlier_run(tmp_path, small_runs)
+    result = run_cli(["-outdir", str(old), *TINY, "-overwrite", "-v_ksp_max_it", "1"],
+                     timeout=120)
+    assert result.returncode == 3, result.stderr[-3000:]
+    lines = [ln for ln in result.stderr.splitlines() if ln.startswith("petscavg: ")]
+    assert len(lines) == 1 and lines[0].startswith("petscavg: solver failure:"), lines
+    assert "Traceback" not in result.stderr
+    assert sorted(p.name for p in old.iterdir()) == ["notes.txt", "petscavg.log"]
+    assert lines[0] in (old / "petscavg.log").read_text()
+
+
+def test_a_failed_runs_log_does_not_block_the_next(tmp_path):
+    out = tmp_path / "out"
+    missing = str(tmp_path / "missing.png")
+    for _ in range(2):  # the second run is refused for its input, not for the folder
+        result = run_cli([missing, missing, "-outdir", str(out), *TINY], timeout=120)
+        _refused(result, f"{missing}: no such file")
+        assert sorted(p.name for p in out.iterdir()) == ["petscavg.log"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Memory
+
+
+def test_memory_estimate_reproduces_the_calibration():
+    """Measured peak RSS (MB, 2 shapes) of the calibration runs; the estimate lies above
+    each, by less than a quarter."""
+    from petscavg.inputs.memory import estimate_mb
+
+    measured = {(2, 7, 1): 275, (2, 8, 1): 428, (2, 8, 2): 341, (2, 9, 1): 1018,
+                (3, 4, 1): 254, (3, 5, 1): 425, (3, 5, 2): 340, (3, 6, 1): 2023}
+    for (dim, level, ranks), mb in measured.items():
+        estimate = estimate_mb(level, dim, 2, ranks)
+        assert mb <= estimate <= 1.25 * mb, (dim, level, ranks, estimate, mb)
+    assert estimate_mb(8, 2, 4, 1) > estimate_mb(8, 2, 2, 1) > estimate_mb(8, 2, 2, 2)
+
+
+def test_memory_available_is_read():
+    from petscavg.inputs.memory import available_mb
+
+    available = available_mb()
+    assert available is None or 0 < available < 2**40
+
+
+def test_memory_check_can_be_skipped(comm):
+    from petscavg.cli import check_memory
+    from petscavg.errors import UserError
+    from petscavg.options import Parameters
+
+    mpi = comm.tompi4py()
+    with pytest.raises(UserError, match="-level 15: the run needs about .* GB .*-memory_check 0"):
+        check_memory(Parameters(level=15), 2, 2, mpi)
+    check_memory(Parameters(level=15, memory_check=False), 2, 2, mpi)  # only logged
+
+
+@pytest.mark.parametrize("ranks", [1, 2])
+def test_level_14_refused_before_any_work(tmp_path, ranks):
+    out = tmp_path / "out"
+    result = run_cli(["-level", "14", "-outdir", str(out)], ranks=ranks, timeout=120)
+    _refused(result, "-level 14: the run needs about", "GB", "-memory_check 0")
+    assert not out.exists()

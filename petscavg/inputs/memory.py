@@ -11,11 +11,14 @@ level, the TAO and multigrid work vectors, the per-shape fields); r_d n bytes pe
 by every rank (each shape's mask raster at the working resolution, the gathers of V o Phi_i).
 
 The constants were measured (peak RSS, ``/usr/bin/time -v``) on the generated bars and cylinders
-with Debian's PETSc 3.18, ``-max_it 3 -figures 0``: 2D levels 4, 6, 7, 8 with 2 shapes,
-level 7 with 4 shapes, level 8 on 2 ranks; 3D levels 4, 5 with 2 shapes, level 5 with 4 shapes
-and on 2 ranks.  For instance 2D level 8: 428 MB measured on 1 rank, 341 MB on 2 ranks;
-3D level 5: 425 MB, 340 MB.  They are rounded up by about 10 %; the pictures and surfaces that
-rank 0 draws afterwards, and large source images, are not counted.
+with Debian's PETSc 3.18, ``-max_it 3 -figures 0`` (fewer alternations do not change the peak):
+2D levels 4, 6, 7, 8 with 2 shapes, level 7 with 4 shapes, level 8 on 2 ranks; 3D levels 4, 5
+with 2 shapes, level 5 with 4 shapes and on 2 ranks; then checked at 2D level 9 and 3D level 6
+(``-max_it 1``).  Measured (MiB): 2D level 8 428 (341 on 2 ranks), level 9 1018; 3D level 5
+425 (340 on 2 ranks), level 6 2023.  The per-node cost of 3D grows a little with the level, so
+its constants are fitted to levels 5 and 6; all are rounded up, so that the estimate lies
+10-25 % above what was measured.  The pictures that rank 0 draws afterwards and large source
+images are not counted.
 
 Not collective: pure Python (plus ``/proc`` and the cgroup files for what is available).
 """
@@ -28,12 +31,16 @@ from typing import Optional
 
 import numpy as np
 
-from .paths import ARRAY_SUFFIXES, IMAGE_SUFFIXES, file_suffix, split_dataset
+from .paths import (ARRAY_SUFFIXES, GIFTI_SUFFIXES, IMAGE_SUFFIXES, NIFTI_SUFFIXES, file_suffix,
+                    split_dataset)
+
+# surfaces (meshio reads more, which are 3D as well)
+MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".vtk", ".vtu", ".msh", ".mesh", ".inp")
 
 # B (MB)
 BASE_MB = 250.0
 # bytes per node of the finest level: a_d, b_d (distributed), r_d (on every rank), per d
-PER_NODE = {2: (1900.0, 580.0, 260.0), 3: (3800.0, 770.0, 450.0)}
+PER_NODE = {2: (1900.0, 580.0, 260.0), 3: (4700.0, 950.0, 555.0)}
 
 
 def nodes(level: int, dim: int) -> int:
@@ -122,18 +129,22 @@ def _array_ndim(path: str) -> Optional[int]:
 
 def input_dimension(paths: list[str]) -> Optional[int]:
     """The largest dimension the input files will have, guessed from their suffixes (and
-    array headers) without reading them; None if unknown."""
+    array headers) without reading them; None if unknown (missing files, unknown suffixes:
+    reading them will tell)."""
     dims = []
     for path in paths:
-        suffix = file_suffix(split_dataset(path)[0])
+        file = split_dataset(path)[0]
+        suffix = file_suffix(file)
+        if not os.path.isfile(file):
+            continue
         if suffix in IMAGE_SUFFIXES:
             dims.append(2)
         elif suffix in ARRAY_SUFFIXES:
             ndim = _array_ndim(path)
             if ndim in (2, 3):
                 dims.append(ndim)
-        else:
-            dims.append(3)  # NIfTI volumes and surface meshes
+        elif suffix in NIFTI_SUFFIXES + GIFTI_SUFFIXES or suffix in MESH_SUFFIXES:
+            dims.append(3)
     return max(dims) if dims else None
 
 
