@@ -29,7 +29,7 @@ OPTIONS = [
     ("outdir", str, "", "output directory (default ./petscavg-output/<case>)"),
     ("case", str, "", "name of the run (default: the options file's name, or bars2d)"),
     ("level", int, 8, "finest level L: grid of 2^L + 1 nodes per direction"),
-    ("coarse_level", int, 4, "coarsest level l0 of the multilevel scheme"),
+    ("coarse_level", int, 5, "coarsest level l0 of the multilevel scheme"),
     ("gamma", float, 1e7, "weight of the mismatch F (gamma)"),
     ("mu", float, 1e-2, "weight of the length L of the average (mu > 0)"),
     ("a1", float, 1e10, "weight of the length change term of W"),
@@ -62,9 +62,11 @@ OPTIONS = [
      "is below this"),
     ("threshold", float, 2e-4, "-stop change: stop a level when the change of (V, Phi_i) is below "
      "this (the paper's criterion)"),
-    ("max_it", int, 60, "maximum alternations (or descent iterations, reduced) per level"),
+    ("max_it", int, 200, "maximum alternations (or descent iterations, reduced) per level"),
     ("resolution", int, 0, "raster resolution of the input masks (default 2^L + 1)"),
-    ("align", str, "centroid", "pre-alignment of file inputs: none, centroid or principal"),
+    ("align", str, "centroid", "pre-alignment: none, centroid or principal (of file inputs, "
+     "when they are placed), rigid or similarity (centroid placement, then each input "
+     "registered to the running average by the overlap of the masks: the starting deformation)"),
     ("margin", float, 0.1, "free space around the inputs' common box (fraction of its side)"),
     ("label", str, "nonzero", "labels of label volumes that make the object: nonzero or 1,2,..."),
     ("components", int, 0, "keep the n largest connected components of each mask (0: all)"),
@@ -220,8 +222,9 @@ class Parameters:
             raise UserError("-max_it must be at least 1")
         if not self.threshold >= 0:
             raise UserError("-threshold must be non-negative")
-        if self.align not in ("none", "centroid", "principal"):
-            raise UserError(f"-align {self.align}: expected none, centroid or principal")
+        if self.align not in ("none", "centroid", "principal", "rigid", "similarity"):
+            raise UserError(f"-align {self.align}: expected none, centroid, principal, rigid "
+                            "or similarity")
         if not 0 <= self.margin < 1:
             raise UserError(f"-margin {self.margin}: must be in [0, 1)")
         if self.components < 0:

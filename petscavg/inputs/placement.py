@@ -45,7 +45,9 @@ class Frame:
         return points @ self.matrix.T + self.offset
 
 
-ALIGNMENTS = ("none", "centroid", "principal")
+ALIGNMENTS = ("none", "centroid", "principal", "rigid", "similarity")
+# rigid and similarity are placed by centroid; the solver then registers each input to the
+# running average (petscavg.solvers.alignment)
 
 # voxels converted to coordinates at a time when summing moments (bounds the memory to ~0.5 GB)
 _MOMENT_CHUNK = 4_000_000

@@ -29,6 +29,7 @@ from ..model.phasefields import destroy_all, input_fields
 from ..profiling import event
 from .riesz import RieszMap
 from .phasefield import PhaseFieldSolver
+from .alignment import initial_displacements
 from .reduced import ReducedDescent
 from .segmentation import segmented_fields
 
@@ -192,9 +193,12 @@ class Averager:
         if V is None:
             V = level.da.createGlobalVec()
             V.set(1.0)
-            us = [level.dav.createGlobalVec() for _ in self.shapes]
-            for u in us:
-                u.set(0.0)
+            if prm.align in ("rigid", "similarity"):
+                us = initial_displacements(level, self.shapes, prm.align, self.comm)
+            else:
+                us = [level.dav.createGlobalVec() for _ in self.shapes]
+                for u in us:
+                    u.set(0.0)
         vsolver = PhaseFieldSolver(problem)
         riesz = RieszMap(level, prm.sigma)
         if prm.descent == "reduced":
