@@ -50,6 +50,8 @@ OPTIONS = [
      "lmvm: the paper's alternation (V solve, then TAO LMVM per shape); sd: the alternation "
      "with the paper's preconditioned steepest descent; reduced: one TAO LMVM over all "
      "deformations of the reduced energy min_V E (V solved in every evaluation)"),
+    ("average_boundary", str, "one", "V on the boundary of Omega: one (V = 1 there, continuous "
+     "with its extension by 1 outside) or natural (the paper's natural boundary condition)"),
     ("h0", str, "elastic", "initial Hessian of the LMVM descent: metric (the H1 metric R of (7.4)) "
      "or elastic (R scaled by -h0_scale plus the elastic stiffness and the Gauss-Newton "
      "mismatch term at the identity)"),
@@ -130,6 +132,7 @@ class Parameters:
     descent: str = _D["descent"]
     stop: str = _D["stop"]
     h0: str = _D["h0"]
+    average_boundary: str = _D["average_boundary"]
     h0_scale: float = _D["h0_scale"]
     gtol: float = _D["gtol"]
     ftol: float = _D["ftol"]
@@ -206,6 +209,8 @@ class Parameters:
                             "expected object or homogeneous")
         if self.descent not in ("reduced", "lmvm", "sd"):
             raise UserError(f"-descent {self.descent}: expected reduced, lmvm or sd")
+        if self.average_boundary not in ("one", "natural"):
+            raise UserError(f"-average_boundary {self.average_boundary}: expected one or natural")
         if self.h0 not in ("metric", "elastic"):
             raise UserError(f"-h0 {self.h0}: expected metric or elastic")
         if not self.h0_scale > 0:

@@ -13,22 +13,28 @@ from petscavg.solvers.phasefield import PhaseFieldSolver
 from problems import small_problem, smooth_displacement
 
 
-def _direction(lev, trial: int) -> PETSc.Vec:
+def _direction(lev, trial: int, boundary: str = "natural") -> PETSc.Vec:
     """A direction with smooth and grid-scale parts, a function of the node coordinates (the
-    same on any number of ranks)."""
+    same on any number of ranks); zero on the boundary of Omega for ``boundary="one"`` (the
+    v-step's space when V = 1 is imposed there)."""
     x = lev.node_coordinates()
     d = lev.dim
     rough = np.sin(x @ (12.9898 * (trial + 1) * np.array([3.0, 7.0, 11.0])[:d]))
     smooth = np.cos(np.pi * (trial + 1) * (x @ np.array([1.0, 2.0, 3.0])[:d]))
+    values = 0.5 * rough + smooth
+    if boundary == "one":
+        values *= np.prod(np.minimum(1.0, 4.0 * x * (1.0 - x) / (4 * lev.h)), axis=1)
     vec = lev.da.createGlobalVec()
-    vec.setArray(0.5 * rough + smooth)
+    vec.setArray(values)
     return vec
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize("boundary", ["one", "natural"])
 @pytest.mark.parametrize("dim", [2, 3])
-def test_vstep_is_the_minimiser(dim):
-    """After the solve the V-derivative of the discrete energy vanishes in every direction.
+def test_vstep_is_the_minimiser(dim, boundary):
+    """After the solve the V-derivative of the discrete energy vanishes in every direction
+    (that keeps V = 1 on the boundary of Omega, for ``-average_boundary one``).
 
     gamma and mu are chosen so that the mismatch and the length term both carry a good share
     (checked: 20-80 %) of the curvature of the energy in V.  With the defaults (gamma 1e7,
@@ -41,8 +47,11 @@ def test_vstep_is_the_minimiser(dim):
     us = [smooth_displacement(lev, 0.02, seed=s) for s in (1, 2)]
     V = lev.da.createGlobalVec()
     V.set(1.0)
-    solver = PhaseFieldSolver(problem)
+    solver = PhaseFieldSolver(problem, boundary)
     solver.solve(us, V)
+    if boundary == "one":
+        on_boundary = _direction(lev, 0, "one").getArray() == 0.0
+        assert on_boundary.any() and np.all(V.getArray()[on_boundary] == 1.0)
 
     def mismatch(x):
         return sum(problem.mismatch_factor * problem.shape_energy(i, u, x).mismatch
@@ -59,7 +68,7 @@ def test_vstep_is_the_minimiser(dim):
     e0, l0 = energy(V), length(V)
     t = 1e-3
     for trial in range(3):
-        dV = _direction(lev, trial)
+        dV = _direction(lev, trial, boundary)
         plus, minus = V.copy(), V.copy()
         plus.axpy(t, dV)
         minus.axpy(-t, dV)

@@ -199,7 +199,7 @@ class Averager:
                 us = [level.dav.createGlobalVec() for _ in self.shapes]
                 for u in us:
                     u.set(0.0)
-        vsolver = PhaseFieldSolver(problem)
+        vsolver = PhaseFieldSolver(problem, prm.average_boundary)
         riesz = RieszMap(level, prm.sigma)
         if prm.descent == "reduced":
             try:

@@ -3,10 +3,18 @@
 For fixed deformations the energy (4.2) is quadratic in V with the SPD matrix of
 ``LevelProblem.vsystem``; one KSP solve (prefix ``v_``, default CG + Jacobi: the matrix is
 dominated by mass-like terms, so the iteration count does not grow with the resolution).
+
+V is extended by 1 outside Omega (the paper).  With ``-average_boundary one`` (default) V = 1
+is also imposed on the boundary nodes (rows and columns eliminated, the system stays SPD), so
+that the extension is continuous and the energy has no jump when a deformed point crosses
+the boundary of Omega: with the paper's natural boundary condition (``natural``) V was 0.976
+on the boundary of the MPEG-7 device0 stars' 33^2 level, the energy jumped by 1.7 where a
+point left Omega, and the line searches failed there.
 """
 
 from __future__ import annotations
 
+import numpy as np
 from petsc4py import PETSc
 
 from ..model.energy import LevelProblem
@@ -16,9 +24,21 @@ from .checks import check_ksp
 class PhaseFieldSolver:
     """Solves for V on one level.  Collective."""
 
-    def __init__(self, problem: LevelProblem):
+    def __init__(self, problem: LevelProblem, boundary: str = "one"):
         self.problem = problem
         self.A, self.b = problem.create_vsystem()
+        self.boundary_rows = None
+        if boundary == "one":
+            lev = problem.level
+            (xs, xe), (ys, ye), (zs, ze) = list(lev.ranges) + [(0, 1)] * (3 - lev.dim)
+            kk, jj, ii = np.meshgrid(np.arange(zs, ze), np.arange(ys, ye), np.arange(xs, xe),
+                                     indexing="ij")
+            edge = lambda a: (a == 0) | (a == lev.n - 1)  # noqa: E731
+            on = edge(ii) | edge(jj) | (edge(kk) if lev.dim == 3 else False)
+            start = self.A.getOwnershipRange()[0]
+            self.boundary_rows = (start + np.flatnonzero(on.ravel())).astype(PETSc.IntType)
+            self._ones = self.b.duplicate()
+            self._ones.set(1.0)
         self.ksp = PETSc.KSP().create(comm=problem.level.comm)
         self.ksp.setOptionsPrefix("v_")
         self.ksp.setType("cg")
@@ -30,6 +50,8 @@ class PhaseFieldSolver:
     def solve(self, displacements: list, V: PETSc.Vec) -> int:
         """V = argmin E[., displacements]; V on entry is the initial guess."""
         self.problem.vsystem(displacements, self.A, self.b)
+        if self.boundary_rows is not None:
+            self.A.zeroRowsColumns(self.boundary_rows, diag=1.0, x=self._ones, b=self.b)
         self.ksp.setOperators(self.A)
         self.ksp.setInitialGuessNonzero(True)
         self.ksp.solve(self.b, V)
@@ -39,3 +61,5 @@ class PhaseFieldSolver:
     def destroy(self) -> None:
         for obj in (self.ksp, self.A, self.b):
             obj.destroy()
+        if self.boundary_rows is not None:
+            self._ones.destroy()
