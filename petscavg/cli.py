@@ -198,12 +198,19 @@ def check_options(comm) -> list[str]:
     names = list(PETSc.Options().getAll())
     errors, _ = check_option_names(names)
     table = option_kinds()
-    if not errors and not any(n.startswith(SOLVER_PREFIXES) and n not in table for n in names):
+    prefixed = [n for n in names if n.startswith(SOLVER_PREFIXES) and n not in table]
+    if not errors and not prefixed:
         return []
-    errors, unverified = check_option_names(names, solver_option_names(comm))
+    try:
+        listed = solver_option_names(comm)
+    except Exception:  # noqa: BLE001 - no list: the solver options are asked about at the end
+        log.warning("petscavg: warning: the solvers' options could not be listed; unknown "
+                    "solver options are reported at the end")
+        listed = None
+    errors, unverified = check_option_names(names, listed)
     if errors:
         raise UserError(unknown_options_message(errors))
-    return unverified
+    return unverified if listed is not None else prefixed
 
 
 def never_used(names: list[str]) -> list[str]:
@@ -318,9 +325,8 @@ def prepare_outdir(params, mpi) -> list[str]:
             return []
         files = output.run_files(outdir)
         if files and not params.overwrite and not output.only_leftovers(files):
-            raise UserError(f"-outdir {outdir} holds the files of "
-                            f"{output.describe_run(outdir, files)}: give -overwrite to replace "
-                            "them, or another -outdir")
+            raise UserError(f"-outdir {outdir} holds {output.describe_run(outdir, files)}: "
+                            "give -overwrite to replace them, or another -outdir")
         try:
             output.remove_run_files(outdir, files)
         except OSError as exc:

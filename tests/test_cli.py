@@ -500,11 +500,13 @@ def test_memory_estimate_reproduces_the_calibration():
     each, by less than a quarter."""
     from petscavg.inputs.memory import estimate_mb
 
-    measured = {(2, 7, 1): 275, (2, 8, 1): 428, (2, 8, 2): 341, (2, 9, 1): 1018,
-                (3, 4, 1): 254, (3, 5, 1): 425, (3, 5, 2): 340, (3, 6, 1): 2023}
+    measured = {(2, 7, 1): 296, (2, 8, 1): 482, (2, 8, 2): 396, (2, 9, 1): 1193,
+                (3, 4, 1): 269, (3, 5, 1): 475, (3, 5, 2): 388, (3, 6, 1): 2032}
     for (dim, level, ranks), mb in measured.items():
         estimate = estimate_mb(level, dim, 2, ranks)
         assert mb <= estimate <= 1.25 * mb, (dim, level, ranks, estimate, mb)
+    assert 333 <= estimate_mb(7, 2, 4, 1) <= 1.25 * 333  # 4 shapes
+    assert 595 <= estimate_mb(5, 3, 4, 1) <= 1.25 * 595
     assert estimate_mb(8, 2, 4, 1) > estimate_mb(8, 2, 2, 1) > estimate_mb(8, 2, 2, 2)
 
 

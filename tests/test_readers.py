@@ -502,6 +502,29 @@ def test_errors_are_one_line(tmp_path):
     assert "\n" not in str(info.value) and "bad.vtu" in str(info.value)
 
 
+def test_damaged_files_refused_in_one_line(tmp_path):
+    """What the fuzzing of tests/test_fuzz.py found, each refused naming the file."""
+    (tmp_path / "cut.off").write_text("OFF\n# a comment, then the file ends\n")
+    _expect_error([tmp_path / "cut.off"], r"cut\.off: the OFF file ends before")  # meshio hangs
+    binary = tmp_path / "cut.stl"
+    meshio.write(str(binary), meshio.Mesh(np.eye(3), [("triangle", np.array([[0, 1, 2]]))]),
+                 file_format="stl", binary=True)
+    binary.write_bytes(binary.read_bytes()[:100])
+    _expect_error([binary], r"cut\.stl: a binary STL file of 1 triangles has 134 bytes")
+    (tmp_path / "text.npy").write_text("not numpy")
+    _expect_error([tmp_path / "text.npy"], r"text\.npy: not a \.npy file")
+    (tmp_path / "empty.h5").write_bytes(b"")
+    _expect_error([tmp_path / "empty.h5"], r"empty\.h5: the file is empty")
+    (tmp_path / "far.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n")
+    _expect_error([tmp_path / "far.obj"], r"far\.obj: .*(points it does not have|cannot read)")
+    grey = np.linspace(0, 1, 400, dtype=np.float32).reshape(20, 20)
+    grey[3, 4] = np.nan
+    Image.fromarray(grey, mode="F").save(tmp_path / "nan.tif")
+    _expect_error([tmp_path / "nan.tif"], r"nan\.tif: 1 of 400 values are not finite \(1 NaN")
+    np.save(tmp_path / "complex.npy", np.ones((5, 5, 5), complex))
+    _expect_error([tmp_path / "complex.npy"], r"complex\.npy: the array holds complex values")
+
+
 # ---------------------------------------------------------------------------------------------
 # input lists
 

@@ -11,14 +11,14 @@ level, the TAO and multigrid work vectors, the per-shape fields); r_d n bytes pe
 by every rank (each shape's mask raster at the working resolution, the gathers of V o Phi_i).
 
 The constants were measured (peak RSS, ``/usr/bin/time -v``) on the generated bars and cylinders
-with Debian's PETSc 3.18, ``-max_it 3 -figures 0`` (fewer alternations do not change the peak):
-2D levels 4, 6, 7, 8 with 2 shapes, level 7 with 4 shapes, level 8 on 2 ranks; 3D levels 4, 5
-with 2 shapes, level 5 with 4 shapes and on 2 ranks; then checked at 2D level 9 and 3D level 6
-(``-max_it 1``).  Measured (MiB): 2D level 8 428 (341 on 2 ranks), level 9 1018; 3D level 5
-425 (340 on 2 ranks), level 6 2023.  The per-node cost of 3D grows a little with the level, so
-its constants are fitted to levels 5 and 6; all are rounded up, so that the estimate lies
-10-25 % above what was measured.  The pictures that rank 0 draws afterwards and large source
-images are not counted.
+with Debian's PETSc 3.18 and the descent with the elastic initial Hessian (``-h0 elastic``),
+``-max_it 3 -figures 0`` (more alternations do not raise the peak): 2D levels 7, 8 and 9 with 2
+shapes, level 7 with 4 shapes, level 8 on 2 ranks; 3D levels 4, 5 and 6 with 2 shapes, level 5
+with 4 shapes and on 2 ranks.  Measured (MiB): 2D level 7 296, level 8 482 (396 on 2 ranks),
+level 9 1193, level 7 with 4 shapes 333; 3D level 4 269, level 5 475 (388 on 2 ranks),
+level 6 2032, level 5 with 4 shapes 595.  B, a, b and r were fitted to these and rounded up,
+so that the estimate lies 5-20 % above what was measured.  The pictures and surfaces that
+rank 0 draws afterwards and large source images are not counted.
 
 Not collective: pure Python (plus ``/proc`` and the cgroup files for what is available).
 """
@@ -40,7 +40,7 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".vtk", ".vtu", ".msh", ".mesh"
 # B (MB)
 BASE_MB = 250.0
 # bytes per node of the finest level: a_d, b_d (distributed), r_d (on every rank), per d
-PER_NODE = {2: (1900.0, 580.0, 260.0), 3: (4700.0, 950.0, 555.0)}
+PER_NODE = {2: (1800.0, 720.0, 650.0), 3: (3900.0, 900.0, 1060.0)}
 
 
 def nodes(level: int, dim: int) -> int:

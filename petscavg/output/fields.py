@@ -274,11 +274,11 @@ def describe_run(outdir: str, files: list[str]) -> str:
         with open(os.path.join(outdir, "summary.json"), encoding="utf-8") as f:
             summary = json.load(f)
         state = "complete" if summary.get("complete") else "incomplete"
-        return (f"a{'n' if state == 'incomplete' else ''} {state} run of case "
+        return (f"the files of a{'n' if state == 'incomplete' else ''} {state} run of case "
                 f"'{summary.get('case', '?')}', level {summary.get('parameters', {}).get('level', '?')}")
     except (OSError, ValueError, AttributeError):
         shown = ", ".join(files[:3]) + (", ..." if len(files) > 3 else "")
-        return f"{len(files)} files of a run: {shown}"
+        return f"the files of an earlier run ({shown})"
 
 
 def remove_run_files(outdir: str, files: list[str]) -> None:
