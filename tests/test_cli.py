@@ -175,8 +175,8 @@ def test_bad_input_files(tmp_path, ranks):
 def test_monitor_time_series(tmp_path):
     """-monitor_output N: a snapshot every N alternations, played by ParaView as a series."""
     out = tmp_path / "mon"
-    result = run_cli(["-outdir", str(out), "-level", "5", "-max_it", "4", "-monitor_output", "2",
-                      "-figures", "0"], ranks=2)
+    result = run_cli(["-outdir", str(out), "-level", "5", "-coarse_level", "4", "-max_it", "4",
+                      "-monitor_output", "2", "-figures", "0"], ranks=2)
     assert result.returncode == 0, result.stderr
     assert leftover_partials(out) == []
     root = ET.parse(out / "monitor.xdmf").getroot()
