@@ -27,7 +27,6 @@ def _shape(mask: np.ndarray, name: str) -> MaskShape:
 
 def _turned(mask: np.ndarray, degrees: float, zoom: float = 1.0) -> np.ndarray:
     """The mask turned counter-clockwise (in x, y) about its centroid, optionally scaled."""
-    n = mask.shape[0]
     c = np.array(ndimage.center_of_mass(mask))  # (row, col) = (y, x)
     a = math.radians(degrees)
     # output (y, x) -> input: x_in = R^-1 (x_out - c) / zoom + c, in (x, y) components

@@ -47,6 +47,25 @@ def test_folds_at_cell_corners_are_infinite_energy(t):
     lev.destroy()
 
 
+@pytest.mark.mpi
+def test_the_energy_repels_a_corner_from_folding():
+    """The volume term is also integrated at the cell corners: pressing a corner towards
+    det 0 (t -> 1 in the test above, the Gauss points still at det > 0.2) makes the energy
+    grow like det^-2 instead of staying flat until the barrier."""
+    problem, lev, _ = small_problem(dim=2, level=4)
+    V = lev.da.createGlobalVec()
+    V.set(1.0)
+    energies = []
+    for t in (0.9, 0.99, 0.999):
+        u = _push_node(lev, np.array([0.5, 0.5]), np.array([t * lev.h, 0.0]))
+        energies.append(problem.shape_energy(0, u, V).elastic)
+        u.destroy()
+    assert energies[1] > 10 * energies[0] and energies[2] > 10 * energies[1], energies
+    V.destroy()
+    problem.destroy()
+    lev.destroy()
+
+
 SMALL = ["-level", "5", "-coarse_level", "4", "-figures", "0"]
 
 

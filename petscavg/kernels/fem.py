@@ -112,18 +112,24 @@ def cell_values(field, corner, N):
 
 
 @njit(**_OPTS)
-def min_corner_det(u, corner, dNc):
-    """Smallest det(I + D u) over the corners of the owned cells (inf if there are none).
+def corner_volume(u, corner, dNc, omega, weight, r, s, want, grad):
+    """The volume term Gamma(det) = det^-s + s/r det^r - (r + s)/r of W at the cell corners.
 
-    ``u`` (nghost, d) ghosted nodal displacement, ``dNc`` (2^d, 2^d, d) physical gradients of
-    the 2^d basis functions at the 2^d corners of a cell.  In 2D det D Phi of a bilinear map
-    is affine on each cell, so positive corners mean no fold anywhere in the cell; in 3D the
-    corners add to the Gauss points what the quadrature cannot see.
+    sum over owned cells e and their corners a of weight omega_a Gamma(det D Phi(x_a)), with
+    ``omega`` the ghosted nodal material weight and ``weight`` the corner rule's weight (times
+    the share of the volume term it carries).  Returns (sum, smallest det); the sum is inf
+    if a corner folds (det <= 0).  With ``want``, adds the derivative to ``grad`` (nghost, d):
+    d det / dF = cof F.  ``u`` (nghost, d) ghosted nodal displacement, ``dNc`` (2^d, 2^d, d)
+    physical gradients of the 2^d basis functions at the 2^d corners of a cell.  In 2D det D
+    Phi of a bilinear map is affine on each cell, so positive corners mean no fold anywhere in
+    the cell; in 3D the corners add to the Gauss points what the quadrature cannot see.
     """
     ncell, nc = corner.shape
     d = u.shape[1]
+    total = 0.0
     best = np.inf
     F = np.empty((d, d))
+    C = np.empty((d, d))
     for e in range(ncell):
         for a in range(nc):
             for i in range(d):
@@ -136,11 +142,32 @@ def min_corner_det(u, corner, dNc):
                     for j in range(d):
                         F[i, j] += ui * dNc[a, c, j]
             if d == 2:
+                C[0, 0] = F[1, 1]
+                C[0, 1] = -F[1, 0]
+                C[1, 0] = -F[0, 1]
+                C[1, 1] = F[0, 0]
                 det = F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]
             else:
-                det = (F[0, 0] * (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1])
-                       - F[0, 1] * (F[1, 0] * F[2, 2] - F[1, 2] * F[2, 0])
-                       + F[0, 2] * (F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]))
+                for i in range(3):
+                    i1, i2 = (i + 1) % 3, (i + 2) % 3
+                    for j in range(3):
+                        j1, j2 = (j + 1) % 3, (j + 2) % 3
+                        C[i, j] = F[i1, j1] * F[i2, j2] - F[i1, j2] * F[i2, j1]
+                det = F[0, 0] * C[0, 0] + F[0, 1] * C[0, 1] + F[0, 2] * C[0, 2]
             if det < best:
                 best = det
-    return best
+            if not det > 0.0:
+                total = np.inf
+                continue
+            wa = weight * omega[corner[e, a]]
+            total += wa * (det ** (-s) + s / r * det**r - (r + s) / r)
+            if want:
+                dg = wa * s * (det ** (r - 1.0) - det ** (-s - 1.0))
+                for c in range(nc):
+                    node = corner[e, c]
+                    for i in range(d):
+                        acc = 0.0
+                        for j in range(d):
+                            acc += C[i, j] * dNc[a, c, j]
+                        grad[node, i] += dg * acc
+    return total, best

@@ -27,7 +27,7 @@ from .composition import BoxGather
 from ..grid.level import Level
 from ..kernels import assembly
 from ..kernels.elasticity import density
-from ..kernels.fem import cell_values, gradient_norm2, min_corner_det
+from ..kernels.fem import cell_values, corner_volume, gradient_norm2
 from ..kernels.quadrature import corners, q1_basis
 
 
@@ -62,6 +62,13 @@ KERNEL_STATS = KernelStats()
 # refinement, and a prolongated deformation stays admissible on the finer level.
 CORNER_DET_MIN = 1e-4
 
+# The volume term of W is integrated by the mean of the Gauss rule and the corner
+# (trapezoidal) rule: both are exact for the bilinear det of a 2D cell, and the corners make
+# the energy itself repel a corner from det = 0 (det^-s), instead of leaving the line search
+# to stop at the barrier above (measured: on the MPEG-7 device0 stars the descent pressed
+# corners onto it from level 7 on, and every line search failed).
+CORNER_SHARE = 0.5
+
 
 class LevelProblem:
     """Fixed inputs (v_i, chi_i) on one level and the energy as a function of V and u_i.
@@ -76,8 +83,12 @@ class LevelProblem:
         self.eps = params.eps_factor * level.h
         self.material = (params.a1, params.a2, params.a3, params.p, params.q, params.r,
                          params.s)
+        # at the Gauss points, the volume term's share of the Gauss rule
+        self._gauss_material = (params.a1, params.a2, (1.0 - CORNER_SHARE) * params.a3,
+                                params.p, params.q, params.r, params.s)
+        self._corner_weight = CORNER_SHARE * params.a3 * level.h**level.dim / 2**level.dim
         self.weights = np.asarray(params.weights_for(self.n_shapes))
-        self.va, self.vb, self.omega, self.edge2 = [], [], [], []
+        self.va, self.vb, self.omega, self.edge2, self.omega_nodes = [], [], [], [], []
         for v_i, chi_i in zip(input_fields, mask_fields):
             vg = level.ghosted(v_i)
             vq = cell_values(vg, level.corner, level.N)
@@ -86,9 +97,12 @@ class LevelProblem:
             self.vb.append(vq**2)
             if params.homogeneous:
                 self.omega.append(np.ones_like(vq))
+                self.omega_nodes.append(np.ones(level.num_ghost))
             else:
-                cq = cell_values(level.ghosted(chi_i), level.corner, level.N)
+                cg = level.ghosted(chi_i)
+                cq = cell_values(cg, level.corner, level.N)
                 self.omega.append((1.0 - params.delta) * cq + params.delta)
+                self.omega_nodes.append((1.0 - params.delta) * cg + params.delta)
         self.gathers = [BoxGather(level) for _ in range(self.n_shapes)]
         self._memo: list = [None] * self.n_shapes  # [u, V, terms, gradient or None]
         self.evaluations = 0  # of one shape's energy (computed, not remembered)
@@ -179,9 +193,15 @@ class LevelProblem:
         w, f, mindet = assembly.shape_energy(
             ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, lev.dN, self.omega[i],
             self.va[i], self.vb[i], vbox, lo, shape, lev.dim, lev.h, lev.n,
-            self.material, want, g)
+            self._gauss_material, want, g)
+        gc = np.zeros((lev.num_ghost, lev.dim)) if want else np.zeros((1, lev.dim))
+        wc, corner_det = corner_volume(ug, lev.corner, self._dNc, self.omega_nodes[i],
+                                       self._corner_weight, self.params.r, self.params.s,
+                                       want, gc)
         self._count(time.perf_counter() - t0, ug, g if want else None)
-        corner_det = min_corner_det(ug, lev.corner, self._dNc)
+        w += wc
+        if want:
+            g[:, :, 0] += gc
         mindet = min(mindet, corner_det)
         if not corner_det > CORNER_DET_MIN * lev.h:
             w = np.inf
