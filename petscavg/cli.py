@@ -23,7 +23,7 @@ import traceback
 
 from petsc4py import PETSc
 
-from .errors import ConvergenceError, UserError
+from .errors import ConvergenceError, Interrupted, UserError, catch_signals, check_interrupt
 from .logs import ALWAYS, configure_logging, log_to_file, set_quiet, to_file_only
 
 log = logging.getLogger("petscavg")
@@ -321,7 +321,7 @@ def prepare_outdir(params, mpi) -> list[str]:
             raise failure(exc) from None
 
     def clean():
-        if mpi.rank != 0:
+        if mpi.rank != 0 or params.restart:  # a restart continues the folder's run
             return []
         files = output.run_files(outdir)
         if files and not params.overwrite and not output.only_leftovers(files):
@@ -387,9 +387,24 @@ def prepare(files: list[str], problems: list[str], mpi):
     return params, shapes, unverified
 
 
+def resume_point(params, fingerprint: str, mpi) -> dict:
+    """The checkpoint that -restart continues from, checked against this run.  Collective."""
+    from .output import checkpoint
+
+    state = mpi.bcast(checkpoint.read(params.outdir) if mpi.rank == 0 else None, root=0)
+    if state is None:
+        raise UserError(f"-restart {params.outdir}: no checkpoint there (a run leaves one "
+                        "after each finished level)")
+    if state.get("fingerprint") != fingerprint:
+        raise UserError(f"-restart {params.outdir}: the checkpoint is of another case, other "
+                        "inputs or other parameters; give those of the interrupted run")
+    return state
+
+
 def run(files: list[str], want_help: bool, problems: list[str] | None = None) -> int:
     comm = PETSc.COMM_WORLD
     mpi = comm.tompi4py()
+    catch_signals()
     configure_logging(mpi.rank)
     from .options import usage
 
@@ -412,7 +427,10 @@ def run(files: list[str], want_help: bool, problems: list[str] | None = None) ->
                  f"{params.coarse_level}..{params.level} ({2**params.level + 1}^"
                  f"{shapes[0].dim}), {mpi.size} ranks, output {params.outdir}")
         averager = Averager(params, shapes, comm)
+        if params.restart:
+            averager.resume = collectively(mpi, resume_point, params, averager.fingerprint, mpi)
         summary = averager.run(write=True)
+        check_interrupt(mpi)
         unconverged = [f"{lv['level']} ({lv['reason']})" for lv in summary["levels"]
                        if not lv["converged"]]
         if unconverged and mpi.rank == 0:
@@ -440,6 +458,13 @@ def run(files: list[str], want_help: bool, problems: list[str] | None = None) ->
     except ConvergenceError as exc:
         _error_line("solver failure", exc, mpi.rank)
         return 3
+    except Interrupted as exc:
+        saved = averager.levels_done[-1].level if averager and averager.levels_done else None
+        where = (f"levels up to {saved} are saved in {params.outdir}; resume with the same "
+                 f"command and -restart {params.outdir}" if saved is not None
+                 else "no level had finished, nothing to resume")
+        _error_line("interrupted", UserError(f"signal {exc.signum}: {where}"), mpi.rank)
+        return 128 + exc.signum
     except Exception:
         traceback.print_exc()
         sys.stderr.flush()

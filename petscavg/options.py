@@ -78,6 +78,8 @@ OPTIONS = [
     ("monitor_output", int, 0, "also write a time series every N alternations (0: never)"),
     ("figures", bool, True, "write PNG figures of the result"),
     ("bench", bool, False, "also measure the triad bandwidth for the performance report"),
+    ("restart", str, "", "continue the interrupted run in this output folder from its last "
+     "finished level (give the same inputs and options as that run)"),
     ("overwrite", bool, False, "replace the files of an earlier run in -outdir (else refused)"),
     ("quiet", bool, False, "print only warnings, errors and the final line (OUTDIR/petscavg.log "
      "has the full log)"),
@@ -111,6 +113,7 @@ class Parameters:
 
     shapes: str = _D["shapes"]
     outdir: str = _D["outdir"]
+    restart: str = _D["restart"]
     case: str = _D["case"]
     level: int = _D["level"]
     coarse_level: int = _D["coarse_level"]
@@ -283,6 +286,11 @@ def read_parameters(files: Optional[list] = None) -> Parameters:
             params.case = "bars2d"
         else:
             params.case = "average"
+    if params.restart:
+        if params.outdir and os.path.abspath(params.outdir) != os.path.abspath(params.restart):
+            raise UserError(f"-restart {params.restart} and -outdir {params.outdir}: a restart "
+                            "writes into the folder it continues")
+        params.outdir = params.restart
     if not params.outdir:
         params.outdir = os.path.join(".", "petscavg-output", params.case)
     return params

@@ -86,8 +86,16 @@ def bend_angle(h5_path: str, spec: str = "bar:180", shape: int = 0) -> float:
 def run_cli(args, ranks: int = 1, timeout: float = 600, cwd=None, module: str = "petscavg"):
     """Run ``python -m petscavg`` (or another module) as a user does (under mpirun for
     ranks > 1)."""
-    import os
     import subprocess
+
+    cmd, env = cli_command(args, ranks, module)
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env,
+                          cwd=cwd)
+
+
+def cli_command(args, ranks: int = 1, module: str = "petscavg"):
+    """(command, environment) of ``python -m petscavg`` as a user runs it."""
+    import os
     import sys
 
     env = dict(os.environ)
@@ -101,5 +109,4 @@ def run_cli(args, ranks: int = 1, timeout: float = 600, cwd=None, module: str = 
     cmd = [sys.executable, "-m", module, *args]
     if ranks > 1:
         cmd = ["mpirun", "-n", str(ranks), *cmd]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env,
-                          cwd=cwd)
+    return cmd, env

@@ -20,6 +20,8 @@ import numpy as np
 from petsc4py import PETSc
 
 from .. import compat
+from ..errors import check_interrupt
+from ..output import checkpoint
 from ..output import fields as output
 from .deformation import DeformationSolver
 from ..model.energy import LevelProblem
@@ -115,6 +117,8 @@ class Averager:
         self.result: dict = {}
         self.series: output.TimeSeries | None = None
         self.levels: list[Level] = []
+        self.resume: dict | None = None  # a checkpoint to continue from (-restart)
+        self.fingerprint = checkpoint.fingerprint(params, shapes)
 
     def run(self, write: bool = True) -> dict:
         prm = self.params
@@ -125,8 +129,24 @@ class Averager:
         t_start = time.perf_counter()
         if write and prm.monitor_output > 0:
             self.series = output.TimeSeries(prm.outdir, self.comm.tompi4py())
+        first = 0
+        if self.resume is not None:  # continue after the checkpoint's level
+            done = self.resume["level"]
+            first = [lv.level for lv in levels].index(done) + 1
+            self.levels_done = [LevelSummary(**lv) for lv in self.resume["levels"]]
+            self.history = [Alternation(**h) for h in self.resume["history"]]
+            V, us = checkpoint.load_fields(checkpoint.level_path(prm.outdir, done),
+                                           levels[first - 1], len(self.shapes))
+            if first == len(levels):
+                self.result = {"V": V, "displacements": us, "level": levels[-1]}
+            else:
+                V_prev, u_prev = self._prolongate(levels[first - 1], levels[first], V, us)
+            log.info(f"restart: levels {levels[0].level}..{done} from the checkpoint in "
+                     f"{prm.outdir}")
         try:
             for k, level in enumerate(levels):
+                if k < first:
+                    continue
                 V, us, inputs, masks, summary = self._run_level(level, V_prev, u_prev)
                 self.levels_done.append(summary)
                 finest = k == len(levels) - 1
@@ -144,6 +164,12 @@ class Averager:
                     fields.destroy()
                     event("output").end()
                 destroy_all(inputs + masks)
+                if write:
+                    checkpoint.write(prm.outdir, {
+                        "fingerprint": self.fingerprint, "level": level.level,
+                        "levels": [asdict(lv) for lv in self.levels_done],
+                        "history": [asdict(h) for h in self.history]}, self.comm.tompi4py())
+                    check_interrupt(self.comm.tompi4py())
                 if finest:
                     self.result = {"V": V, "displacements": us, "level": level}
                     break
@@ -269,6 +295,7 @@ class Averager:
                     seconds=time.perf_counter() - t0, gradient_norm=gnorm)
                 self.history.append(record)
                 log.info(record.line())
+                check_interrupt(self.comm.tompi4py())
                 if self.series is not None and it % prm.monitor_output == 0:
                     fields = level_fields(level, V, inputs, masks, us, prm)
                     self.series.add(fields, prm, self._frame_attrs())

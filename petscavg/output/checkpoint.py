@@ -1,0 +1,75 @@
+"""Checkpoints after every finished level, and the exact restart from them (``-restart``).
+
+A finished level leaves ``average_level<l>.h5`` with V and every displacement in float64
+(bitwise the solver's state) and ``checkpoint.json`` (rank 0, atomic): the level, the
+history and level summaries so far, and a fingerprint of everything the result depends on
+(the parameters that change the fields and the input masks).  Each level starts from the
+previous level's final fields alone (its solvers, quasi-Newton histories and step scales
+are made afresh), so a run restarted from the checkpoint of level l redoes the interrupted
+level from its start and ends with exactly the fields and energies of an uninterrupted run;
+on another number of ranks, up to roundoff.  Work within the interrupted level is lost.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+
+import h5py
+import numpy as np
+from petsc4py import PETSc
+
+from .atomic import write_text
+
+CHECKPOINT = "checkpoint.json"
+# parameters that do not change the fields (where and how the results are shown)
+NEUTRAL = {"outdir", "restart", "overwrite", "quiet", "figures", "memory_check", "bench",
+           "monitor_output", "case"}
+
+
+def fingerprint(params, shapes) -> str:
+    """A hash of the parameters that change the result and of the input masks."""
+    digest = hashlib.sha256()
+    relevant = {k: v for k, v in params.as_dict().items() if k not in NEUTRAL}
+    digest.update(json.dumps(relevant, sort_keys=True, default=str).encode())
+    for s in shapes:
+        digest.update(np.ascontiguousarray(s.mask).tobytes())
+        digest.update(np.asarray(s.origin, dtype=float).tobytes())
+        digest.update(np.float64(s.spacing).tobytes())
+    return digest.hexdigest()
+
+
+def write(outdir: str, state: dict, comm) -> None:
+    """checkpoint.json on rank 0.  Collective."""
+    if comm.rank == 0:
+        write_text(os.path.join(outdir, CHECKPOINT), json.dumps(state, default=float))
+    comm.Barrier()
+
+
+def read(outdir: str) -> dict | None:
+    """The checkpoint of ``outdir`` (None if there is none).  Not collective."""
+    path = os.path.join(outdir, CHECKPOINT)
+    if not os.path.exists(path):
+        return None
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
+def level_path(outdir: str, level: int) -> str:
+    return os.path.join(outdir, f"average_level{level}.h5")
+
+
+def load_fields(path: str, level, n_shapes: int) -> tuple[PETSc.Vec, list]:
+    """V and the displacements of a finished level, each rank reading its owned block.
+    Collective."""
+    slab = tuple(slice(s, e) for s, e in reversed(level.ranges))
+    with h5py.File(path, "r", driver="mpio", comm=level.comm.tompi4py()) as f:
+        V = level.da.createGlobalVec()
+        V.setArray(np.ascontiguousarray(f["V"][slab]).ravel())
+        us = []
+        for i in range(n_shapes):
+            u = level.dav.createGlobalVec()
+            u.setArray(np.ascontiguousarray(f[f"displacement_{i}"][slab][..., :level.dim]).ravel())
+            us.append(u)
+    return V, us
