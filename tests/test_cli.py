@@ -462,7 +462,7 @@ def test_overwrite_removes_the_earlier_run(tmp_path, small_runs):
     assert result.returncode == 0, result.stderr[-3000:]
     names = sorted(p.name for p in old.iterdir())
     assert names == ["average.h5", "average.xdmf", "average_level4.h5", "average_level4.xdmf",
-                     "notes.txt", "petscavg.log", "summary.json"], names
+                     "checkpoint.json", "notes.txt", "petscavg.log", "summary.json"], names
     summary = json.loads((old / "summary.json").read_text())
     assert summary["complete"] and summary["parameters"]["level"] == 4
     assert "files of an earlier run" in (old / "petscavg.log").read_text()

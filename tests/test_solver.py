@@ -153,10 +153,13 @@ def test_homogeneous_and_weighted_variants_run():
                         elastic_domain="homogeneous")
     avg.destroy()
     assert all(d > 0 for d in summary["history"][-1]["min_det"])
-    # all the weight on the straight bar: the average is the straight bar, which stays put
-    avg, summary = _run(["bar:180", "bar:118"], 4, 4, max_it=6, weights="1,0")
-    try:
-        u0, u1 = avg.result["displacements"]
-        assert u0.norm(PETSc.NormType.INFINITY) < 0.25 * u1.norm(PETSc.NormType.INFINITY)
-    finally:
+    # most of the weight on the straight bar: the average moves towards it, so the straight
+    # bar stores far less of the elastic energy than with equal weights (measured at 30
+    # alternations: W_0 / W_1 = 0.033 against 1.14)
+    ratios = {}
+    for weights in ("0.9,0.1", ""):
+        avg, summary = _run(["bar:180", "bar:118"], 4, 4, max_it=30, weights=weights)
         avg.destroy()
+        w0, w1 = summary["history"][-1]["elastic"]
+        ratios[weights] = w0 / w1
+    assert ratios["0.9,0.1"] < 0.1 * ratios[""], ratios
