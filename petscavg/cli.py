@@ -123,49 +123,14 @@ def performance(mpi, params) -> dict:
 # Every option heard
 
 
-def _list_solver_options(comm) -> None:
-    """Let PETSc print the options of every solver prefix, as ``-help`` does
-    (:mod:`petscavg.solvers.help`) but with a Riesz map of two multigrid levels, so that the
-    coarse solver's options are listed too.  Collective."""
-    from .grid.level import create_hierarchy
-    from .solvers.defaults import solver_defaults
-    from .solvers.riesz import RieszMap
-
-    opts = PETSc.Options()
-    added = not opts.hasName("help")
-    if added:
-        opts.setValue("help", "")
-    level = create_hierarchy(comm, 2, 3, 3)[0]
-    objects = []
-    try:
-        for prefix in ("v_", "seg_"):
-            ksp = PETSc.KSP().create(comm=comm)
-            objects.append(ksp)
-            ksp.setOptionsPrefix(prefix)
-            ksp.setType("cg")
-            ksp.getPC().setType("jacobi")
-            ksp.setFromOptions()
-        objects.append(RieszMap(level, 0.05))
-        tao = PETSc.TAO().create(comm=comm)
-        objects.append(tao)
-        tao.setOptionsPrefix("phi_")
-        tao.setType("lmvm")
-        with solver_defaults("phi_", {"tao_ls_type": "armijo"}):
-            tao.setFromOptions()
-    finally:
-        for obj in objects:
-            obj.destroy()
-        level.destroy()
-        if added:
-            opts.delValue("help")
-
-
 def solver_option_names(comm) -> list[str]:
     """The names (without the dash) of the options the solvers list with ``-help``, read from
     PETSc's help text (captured from rank 0's standard output, then sent to all).
     Collective."""
     import io
     import tempfile
+
+    from .solvers.help import print_solver_help
 
     libc = ctypes.CDLL(None)
     sys.stdout.flush()
@@ -176,7 +141,7 @@ def solver_option_names(comm) -> list[str]:
             libc.fflush(None)
             os.dup2(tmp.fileno(), 1)
             sys.stdout = python_out
-            _list_solver_options(comm)
+            print_solver_help(comm, 3)
             libc.fflush(None)
         finally:
             sys.stdout = saved_stdout

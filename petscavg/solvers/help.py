@@ -15,13 +15,15 @@ from .defaults import solver_defaults
 from .riesz import RieszMap
 
 
-def print_solver_help(comm) -> None:
-    """Let PETSc print the options of each solver prefix.  Collective."""
+def print_solver_help(comm, level_number: int = 2) -> None:
+    """Let PETSc print the options of each solver prefix, on a 2D grid of level
+    ``level_number`` (3: a Riesz map of two multigrid levels, whose coarse solver's options
+    are then listed too).  Collective."""
     opts = PETSc.Options()
     added = not opts.hasName("help")
     if added:
         opts.setValue("help", "")
-    level = create_hierarchy(comm, 2, 2, 2)[0]
+    level = create_hierarchy(comm, 2, level_number, level_number)[0]
     objects = []
     try:
         for prefix in ("v_", "seg_"):
