@@ -193,3 +193,15 @@ def test_default_example_converges_on_every_level(tmp_path):
         assert lv["reason"] == "CONVERGED_GRADIENT"
         assert min(lv["min_det"]) > 0.5
     assert "not converged" not in result.stdout
+
+
+def test_time_left_from_the_gradient_decay():
+    """|g| halving every alternation at 2 s each, 1/64 of its largest value, gtol 1/256: two
+    more halvings, about 4 s; a flat |g| gives no estimate."""
+    from petscavg.solvers.multilevel import _time_left
+
+    norms = [2.0**-k for k in range(7)]
+    assert _time_left(norms, 2.0**-8, [2.0] * 7, 100) == "  ~4 s left"
+    assert _time_left(norms, 2.0**-8, [2.0] * 7, 1) == "  ~2 s left"  # capped by max_it
+    assert _time_left([1.0] * 7, 1e-2, [2.0] * 7, 100) == "  (|g| not falling)"
+    assert _time_left(norms, 0.1, [2.0] * 7, 100) == "  (gtol met)"

@@ -99,6 +99,21 @@ def unfold(problem: LevelProblem, us: list, V: PETSc.Vec, halvings: int = 40) ->
                         "the identity", problem.level.level, i, k)
 
 
+def _time_left(norms: list, gtol: float, seconds: list, left: int, window: int = 5) -> str:
+    """An estimate of the time the level still needs, from the decay of the gradient norm
+    over the last ``window`` alternations towards -gtol (at most ``left`` alternations)."""
+    if len(norms) <= window:
+        return ""
+    ratio = norms[-1] / max(norms)
+    rate = (math.log(norms[-1 - window]) - math.log(norms[-1])) / window
+    if ratio <= gtol:
+        return "  (gtol met)"
+    if not rate > 0:
+        return "  (|g| not falling)"
+    need = min(math.log(ratio / gtol) / rate, left)
+    return f"  ~{need * sum(seconds[-window:]) / window:.0f} s left"
+
+
 def _rms(vec: PETSc.Vec, nodes: int) -> float:
     """Root mean square over nodes: a discrete L2(Omega) norm, independent of resolution."""
     return vec.norm() / math.sqrt(nodes)
@@ -248,6 +263,7 @@ class Averager:
         energy = previous = math.nan
         norms: list = []
         evaluations = v_total = 0
+        seconds: list = []
         try:
             unfold(problem, us, V)
             for it in range(1, prm.max_it + 1):
@@ -294,7 +310,8 @@ class Averager:
                     steps=[r.step for r in reports], min_det=min_det, change=change,
                     seconds=time.perf_counter() - t0, gradient_norm=gnorm)
                 self.history.append(record)
-                log.info(record.line())
+                seconds.append(record.seconds)
+                log.info(record.line() + _time_left(norms, prm.gtol, seconds, prm.max_it - it))
                 check_interrupt(self.comm.tompi4py())
                 if self.series is not None and it % prm.monitor_output == 0:
                     fields = level_fields(level, V, inputs, masks, us, prm)
