@@ -392,3 +392,13 @@ def test_readers_record_the_input_raster(tmp_path):
         node = shape.spacing * abs(np.linalg.det(shape.frame.matrix)) ** (1.0 / shape.dim)
         error = np.linalg.norm(_placed_centroid(shape) - expected)
         assert error < 0.25 * node, (shape.name, error, node)
+
+
+def test_figures_when_the_working_folder_holds_a_folder_named_cal(tmp_path):
+    """matplotlib's default mathtext fontset hands "cal" (for \\mathcal) to FreeType as a file
+    name; with a folder of that name in the working directory the energy figure failed."""
+    (tmp_path / "cal").mkdir()
+    result = run_cli(["-level", "4", "-coarse_level", "3", "-max_it", "3", "-outdir", "out"],
+                     cwd=str(tmp_path), timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "out" / "energy.png").exists()

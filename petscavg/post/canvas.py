@@ -23,8 +23,12 @@ log = logging.getLogger(__name__)
 DPI = 110
 
 
+# mathtext in Computer Modern: its fontset maps \mathcal to a font of its own (the default
+# DejaVu fontset hands the name "cal" to FreeType as a file name, and a file or folder named
+# "cal" in the working directory then broke the energy figure)
 STYLE = {"font.size": 10, "axes.titlesize": 10.5, "figure.titlesize": 13,
-          "axes.labelsize": 10, "legend.fontsize": 8.5, "image.interpolation": "nearest"}
+          "axes.labelsize": 10, "legend.fontsize": 8.5, "image.interpolation": "nearest",
+          "mathtext.fontset": "cm"}
 
 
 SHAPE_COLOURS = ["tab:blue", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:olive",
