@@ -15,6 +15,7 @@ from typing import Optional
 import numpy as np
 from petsc4py import PETSc
 
+from ..kernels.fem import weighted_stencil
 from ..kernels.quadrature import corners, gauss_rule, q1_basis, reference_matrices
 
 
@@ -173,6 +174,16 @@ class Level:
             cc = np.where(cols >= 0, cols * dof + c, -1)
             mat.setValuesIJV(indptr, cc.ravel().astype(PETSc.IntType), vals,
                              addv=PETSc.InsertMode.ADD_VALUES, rowmap=r.astype(PETSc.IntType))
+
+    def add_weighted(self, mat: PETSc.Mat, mass_weight, stiff_weight) -> None:
+        """Add M[m] + K[s] (``kernels.fem.weighted_stencil``: the weights m, s at the Gauss
+        points of the owned cells, arrays or scalars) into the scalar ``mat``.  Not
+        collective (assembly is left to the caller)."""
+        lo = np.array([s for s, _ in self.ranges])
+        shape = np.array(self.cell_shape) + 1
+        stencil = weighted_stencil(mass_weight, stiff_weight, self.wq, self.N, self.dN,
+                                   self.cell_index, lo, shape)
+        self.add_stencil(mat, lo, shape, stencil)
 
     def _element_stencil(self, element: np.ndarray) -> tuple:
         """Stencil of a constant element matrix summed over the owned cells."""

@@ -302,8 +302,9 @@ class LevelProblem:
     def destroy(self) -> None:
         for g in self.gathers:
             g.destroy()
-        for memo in self._memo:
-            for vec in (memo or [])[:2] + ([memo[3]] if memo and memo[3] else []):
-                vec.destroy()
+        for memo in filter(None, self._memo):
+            for vec in (memo[0], memo[1], memo[3]):
+                if vec is not None:
+                    vec.destroy()
         for obj in (self.length_matrix, self._ones, self._m1):
             obj.destroy()

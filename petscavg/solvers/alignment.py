@@ -42,10 +42,7 @@ GRID = {2: 65, 3: 33}
 def _raster(shape, n: int) -> np.ndarray:
     """Mask of ``shape`` sampled at the n^d nodes of Omega (C order), slightly smoothed."""
     d = shape.dim
-    axes = np.linspace(0.0, 1.0, n)
-    grids = np.meshgrid(*([axes] * d), indexing="ij")  # C order: (z,) y, x
-    pts = np.stack([g.ravel() for g in grids[::-1]], axis=1)  # x, y, z order
-    index = (pts - shape.origin) / shape.spacing  # x, y, z order
+    index = (_nodes(n, d) - shape.origin) / shape.spacing  # x, y, z order
     values = ndimage.map_coordinates(shape.mask.astype(float), index[:, ::-1].T, order=1,
                                      cval=0.0)
     return ndimage.gaussian_filter(values.reshape((n,) * d), 0.7)

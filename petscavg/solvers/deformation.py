@@ -110,9 +110,8 @@ class DeformationSolver:
         if h0 == "elastic":
             self.h0 = []
             for i in range(problem.n_shapes):
-                mass, stiff = problem.hessian_model(i)
-                self.h0.append(RieszMap(lev, riesz.sigma, scale=h0_scale, mass_weight=mass,
-                                        stiff_weight=stiff))
+                self.h0.append(RieszMap(lev, riesz.sigma, scale=h0_scale,
+                                        model=problem.hessian_model(i)))
         if method != "sd":
             for i in range(problem.n_shapes):
                 tao = PETSc.TAO().create(comm=lev.comm)

@@ -30,13 +30,10 @@ class PhaseFieldSolver:
         self.boundary_rows = None
         if boundary == "one":
             lev = problem.level
-            (xs, xe), (ys, ye), (zs, ze) = list(lev.ranges) + [(0, 1)] * (3 - lev.dim)
-            kk, jj, ii = np.meshgrid(np.arange(zs, ze), np.arange(ys, ye), np.arange(xs, xe),
-                                     indexing="ij")
-            edge = lambda a: (a == 0) | (a == lev.n - 1)  # noqa: E731
-            on = edge(ii) | edge(jj) | (edge(kk) if lev.dim == 3 else False)
+            nodes = lev.box_nodes(*lev.owned_box())  # natural indices, in the array's order
+            on = np.any((nodes == 0) | (nodes == lev.n - 1), axis=1)
             start = self.A.getOwnershipRange()[0]
-            self.boundary_rows = (start + np.flatnonzero(on.ravel())).astype(PETSc.IntType)
+            self.boundary_rows = (start + np.flatnonzero(on)).astype(PETSc.IntType)
             self._ones = self.b.duplicate()
             self._ones.set(1.0)
         self.ksp = PETSc.KSP().create(comm=problem.level.comm)

@@ -9,12 +9,10 @@ operators (the DM is used for the hierarchy only).
 
 from __future__ import annotations
 
-import numpy as np
 from petsc4py import PETSc
 
 from .. import compat
 from ..grid.level import Level
-from ..kernels.fem import weighted_stencil
 from .checks import check_ksp
 from .defaults import solver_defaults
 
@@ -30,23 +28,16 @@ class RieszMap:
     prefix = "riesz_"
 
     def __init__(self, level: Level, sigma: float, coarsest: int = 2, scale: float = 1.0,
-                 mass_weight=None, stiff_weight=None):
+                 model: tuple | None = None):
         self.level = level
         self.sigma = sigma
         self.scalar = level.mass().copy()
         self.scalar.axpy(0.5 * sigma**2, level.stiffness())
-        if mass_weight is not None or stiff_weight is not None:
-            # scale R + M[m] + K[s]: the metric plus a model of the energy's Hessian
+        if model is not None:
+            # scale R + M[m] + K[s]: the metric plus a model (m, s) of the energy's Hessian
             self.scalar.scale(scale)
-            zero = np.zeros_like(mass_weight if mass_weight is not None else stiff_weight)
-            lo = np.array([s for s, _ in level.ranges])
-            shape = np.array(level.cell_shape) + 1
-            stencil = weighted_stencil(zero if mass_weight is None else mass_weight,
-                                       zero if stiff_weight is None else stiff_weight,
-                                       level.wq, level.N, level.dN, level.cell_index, lo,
-                                       shape)
             weighted = level.da.createMat()
-            level.add_stencil(weighted, lo, shape, stencil)
+            level.add_weighted(weighted, *model)
             weighted.assemble()
             self.scalar.axpy(1.0, weighted)
             weighted.destroy()

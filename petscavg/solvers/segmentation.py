@@ -38,7 +38,7 @@ from petsc4py import PETSc
 
 from ..errors import UserError
 from ..grid.level import Level
-from ..kernels.fem import cell_values, gradient_norm2, weighted_stencil
+from ..kernels.fem import cell_values, gradient_norm2
 from ..inputs.grey import GreyShape
 from ..profiling import event
 from .checks import check_ksp
@@ -96,8 +96,6 @@ class Segmentation:
         self.params = params
         self.params.validate()
         da = level.da
-        self._lo = np.array([s for s, _ in level.ranges])
-        self._shape = np.array(level.cell_shape) + 1
         self.A_u = self._create_matrix()
         self.A_v = self._create_matrix()
         self.b_u = da.createGlobalVec()
@@ -129,12 +127,9 @@ class Segmentation:
         return mat
 
     def _assemble(self, mat: PETSc.Mat, mass_weight, stiff_weight) -> None:
-        lev = self.level
         event("seg-assembly").begin()
-        stencil = weighted_stencil(mass_weight, stiff_weight, lev.wq, lev.N, lev.dN,
-                                   lev.cell_index, self._lo, self._shape)
         mat.zeroEntries()
-        lev.add_stencil(mat, self._lo, self._shape, stencil)
+        self.level.add_weighted(mat, mass_weight, stiff_weight)
         mat.assemble()
         event("seg-assembly").end()
 
