@@ -112,35 +112,105 @@ def cell_values(field, corner, N):
 
 
 @njit(**_OPTS)
-def corner_volume(u, corner, dNc, omega, weight, r, s, want, grad):
+def _gamma(det, r, s):
+    """Gamma(det) = det^-s + s/r det^r - (r + s)/r and s (det^(r-1) - det^(-s-1)) = Gamma'.
+
+    The default r = s = 2 by products: pow costs more than the rest of a corner."""
+    if r == 2.0 and s == 2.0:
+        d2 = det * det
+        inv2 = 1.0 / d2
+        return inv2 + d2 - 2.0, 2.0 * (det - inv2 / det)
+    return (det ** (-s) + s / r * det**r - (r + s) / r,
+            s * (det ** (r - 1.0) - det ** (-s - 1.0)))
+
+
+@njit(**_OPTS)
+def _corner_volume_2d(u, corner, h, omega, weight, r, s, want, grad):
+    """corner_volume in 2D, unrolled: corner a = 0..3 at (a & 1, a >> 1) of the cell."""
+    ncell = corner.shape[0]
+    inv_h = 1.0 / h
+    total = 0.0
+    best = np.inf
+    for e in range(ncell):
+        n0, n1, n2, n3 = corner[e, 0], corner[e, 1], corner[e, 2], corner[e, 3]
+        # edge differences: x along the bottom (0-1) and top (2-3), y on the left (0-2)
+        # and right (1-3) edges
+        bx0 = (u[n1, 0] - u[n0, 0]) * inv_h + 1.0
+        bx1 = (u[n1, 1] - u[n0, 1]) * inv_h
+        tx0 = (u[n3, 0] - u[n2, 0]) * inv_h + 1.0
+        tx1 = (u[n3, 1] - u[n2, 1]) * inv_h
+        ly0 = (u[n2, 0] - u[n0, 0]) * inv_h
+        ly1 = (u[n2, 1] - u[n0, 1]) * inv_h + 1.0
+        ry0 = (u[n3, 0] - u[n1, 0]) * inv_h
+        ry1 = (u[n3, 1] - u[n1, 1]) * inv_h + 1.0
+        for a in range(4):
+            if a & 1:
+                y0, y1, ylo, yhi = ry0, ry1, n1, n3
+            else:
+                y0, y1, ylo, yhi = ly0, ly1, n0, n2
+            if a & 2:
+                x0, x1, xlo, xhi = tx0, tx1, n2, n3
+            else:
+                x0, x1, xlo, xhi = bx0, bx1, n0, n1
+            # F = [[x0, y0], [x1, y1]] (columns d/dx, d/dy)
+            det = x0 * y1 - y0 * x1
+            if det < best:
+                best = det
+            if not det > 0.0:
+                total = np.inf
+                continue
+            wa = weight * omega[corner[e, a]]
+            value, slope = _gamma(det, r, s)
+            total += wa * value
+            if want:
+                dg = wa * slope * inv_h
+                # cof F = [[y1, -x1], [-y0, x0]]: d det/d F[i, 0] along x, F[i, 1] along y
+                gx0, gx1 = dg * y1, -dg * y0
+                gy0, gy1 = -dg * x1, dg * x0
+                grad[xhi, 0] += gx0
+                grad[xhi, 1] += gx1
+                grad[xlo, 0] -= gx0
+                grad[xlo, 1] -= gx1
+                grad[yhi, 0] += gy0
+                grad[yhi, 1] += gy1
+                grad[ylo, 0] -= gy0
+                grad[ylo, 1] -= gy1
+    return total, best
+
+
+@njit(**_OPTS)
+def corner_volume(u, corner, h, omega, weight, r, s, want, grad):
     """The volume term Gamma(det) = det^-s + s/r det^r - (r + s)/r of W at the cell corners.
 
     sum over owned cells e and their corners a of weight omega_a Gamma(det D Phi(x_a)), with
     ``omega`` the ghosted nodal material weight and ``weight`` the corner rule's weight (times
     the share of the volume term it carries).  Returns (sum, smallest det); the sum is inf
     if a corner folds (det <= 0).  With ``want``, adds the derivative to ``grad`` (nghost, d):
-    d det / dF = cof F.  ``u`` (nghost, d) ghosted nodal displacement, ``dNc`` (2^d, 2^d, d)
-    physical gradients of the 2^d basis functions at the 2^d corners of a cell.  In 2D det D
-    Phi of a bilinear map is affine on each cell, so positive corners mean no fold anywhere in
-    the cell; in 3D the corners add to the Gauss points what the quadrature cannot see.
+    d det / dF = cof F.  ``u`` (nghost, d) ghosted nodal displacement, ``h`` the cell width.
+
+    At a corner of an axis-parallel Q1 cell, the derivative along axis k is the difference
+    along the cell's edge in direction k from that corner: column k of D u is
+    (u(corner with bit k set) - u(corner with bit k clear)) / h, d^2 differences per corner
+    instead of the 2^d d^2 products of the basis gradients.  In 2D det D Phi of a bilinear
+    map is affine on each cell, so positive corners mean no fold anywhere in the cell; in 3D
+    the corners add to the Gauss points what the quadrature cannot see.
     """
+    if u.shape[1] == 2:
+        return _corner_volume_2d(u, corner, h, omega, weight, r, s, want, grad)
     ncell, nc = corner.shape
     d = u.shape[1]
+    inv_h = 1.0 / h
     total = 0.0
     best = np.inf
     F = np.empty((d, d))
     C = np.empty((d, d))
     for e in range(ncell):
         for a in range(nc):
-            for i in range(d):
-                for j in range(d):
-                    F[i, j] = 1.0 if i == j else 0.0
-            for c in range(nc):
-                node = corner[e, c]
+            for k in range(d):
+                hi = corner[e, a | (1 << k)]
+                lo = corner[e, a & ~(1 << k)]
                 for i in range(d):
-                    ui = u[node, i]
-                    for j in range(d):
-                        F[i, j] += ui * dNc[a, c, j]
+                    F[i, k] = (u[hi, i] - u[lo, i]) * inv_h + (1.0 if i == k else 0.0)
             if d == 2:
                 C[0, 0] = F[1, 1]
                 C[0, 1] = -F[1, 0]
@@ -160,14 +230,15 @@ def corner_volume(u, corner, dNc, omega, weight, r, s, want, grad):
                 total = np.inf
                 continue
             wa = weight * omega[corner[e, a]]
-            total += wa * (det ** (-s) + s / r * det**r - (r + s) / r)
+            value, slope = _gamma(det, r, s)
+            total += wa * value
             if want:
-                dg = wa * s * (det ** (r - 1.0) - det ** (-s - 1.0))
-                for c in range(nc):
-                    node = corner[e, c]
+                dg = wa * slope * inv_h
+                for k in range(d):
+                    hi = corner[e, a | (1 << k)]
+                    lo = corner[e, a & ~(1 << k)]
                     for i in range(d):
-                        acc = 0.0
-                        for j in range(d):
-                            acc += C[i, j] * dNc[a, c, j]
-                        grad[node, i] += dg * acc
+                        gk = dg * C[i, k]
+                        grad[hi, i] += gk
+                        grad[lo, i] -= gk
     return total, best

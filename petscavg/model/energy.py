@@ -28,7 +28,6 @@ from ..grid.level import Level
 from ..kernels import assembly
 from ..kernels.elasticity import density
 from ..kernels.fem import cell_values, corner_volume, gradient_norm2
-from ..kernels.quadrature import corners, q1_basis
 
 
 @dataclass
@@ -106,10 +105,6 @@ class LevelProblem:
         self.gathers = [BoxGather(level) for _ in range(self.n_shapes)]
         self._memo: list = [None] * self.n_shapes  # [u, V, terms, gradient or None]
         self.evaluations = 0  # of one shape's energy (computed, not remembered)
-        # basis gradients at the cell corners: folds are checked there as well as at the
-        # Gauss points (in 2D, det D Phi is affine on a cell: positive corners, no fold)
-        _, dnc = q1_basis(corners(level.dim).astype(float))
-        self._dNc = np.ascontiguousarray(dnc / level.h)
         mu, eps = params.mu, self.eps
         self.length_matrix = level.stiffness().copy()
         self.length_matrix.scale(mu * eps)
@@ -195,7 +190,7 @@ class LevelProblem:
             self.va[i], self.vb[i], vbox, lo, shape, lev.dim, lev.h, lev.n,
             self._gauss_material, want, g)
         gc = np.zeros((lev.num_ghost, lev.dim)) if want else np.zeros((1, lev.dim))
-        wc, corner_det = corner_volume(ug, lev.corner, self._dNc, self.omega_nodes[i],
+        wc, corner_det = corner_volume(ug, lev.corner, lev.h, self.omega_nodes[i],
                                        self._corner_weight, self.params.r, self.params.s,
                                        want, gc)
         self._count(time.perf_counter() - t0, ug, g if want else None)
