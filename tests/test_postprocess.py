@@ -19,7 +19,7 @@ from problems import run_cli
 from petscavg.post import nifti, surfaces
 from petscavg.post.canvas import isometry_range
 from petscavg.post.postprocess import postprocess
-from petscavg.post.result import PostprocessError, run_on_root
+from petscavg.post.result import PostprocessError, run_on_root, run_spread
 from petscavg.inputs.meshes import edge_counts
 from petscavg.inputs.placement import Frame
 
@@ -176,6 +176,24 @@ def test_run_on_root_raises_on_every_rank():
     with pytest.raises((ValueError, PostprocessError), match="broken on rank 0"):
         run_on_root(comm, fails)
     assert run_on_root(comm, lambda: 42) == (42 if comm.rank == 0 else None)
+
+
+@pytest.mark.mpi
+def test_run_spread_shares_work_and_failures():
+    comm = MPI.COMM_WORLD
+    works = [lambda k=k: (k, comm.rank) for k in range(3)]
+    done = run_spread(comm, works)
+    if comm.rank == 0:
+        assert done == [(k, k % comm.size) for k in range(3)]
+    else:
+        assert done is None
+
+    def fails_on_last():
+        raise ValueError(f"broken on rank {comm.rank}")
+
+    last = comm.size - 1
+    with pytest.raises((ValueError, PostprocessError), match=f"broken on rank {last}"):
+        run_spread(comm, [lambda: 1] * last + [fails_on_last])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -442,23 +442,27 @@ def _phase1_2d(B, ul, mc, density):
 def _phase3_2d(B, G, nc):
     """The cell's gradient per corner (G rows: elastic x, y, mismatch x, y) from B.
 
-    nc (= 4) is passed at run time: the loop over corners then gets vectorised with a
-    run-time check that G and B do not overlap."""
+    Points outside, corners inside: the corner tables are rows of B contiguous in the
+    corner, so the inner loop is one SIMD operation over the 4 corners.  nc (= 4) is passed
+    at run time: a loop of constant length 4 would be unrolled instead of vectorised."""
     Q = _Q2
-    for c in range(nc):
-        gx = gy = mx = my = 0.0
-        for q in range(Q):
+    for k in range(4 * Q):
+        G[k] = 0.0
+    for q in range(Q):
+        p00 = B[_R_P2 * Q + q]
+        p01 = B[(_R_P2 + 1) * Q + q]
+        p10 = B[(_R_P2 + 2) * Q + q]
+        p11 = B[(_R_P2 + 3) * Q + q]
+        c0 = B[_R_CG2 * Q + q]
+        c1 = B[(_R_CG2 + 1) * Q + q]
+        for c in range(nc):
             dx = B[(_C_DX2 + q) * Q + c]
             dy = B[(_C_DY2 + q) * Q + c]
             nn = B[(_C_N2 + q) * Q + c]
-            gx += B[_R_P2 * Q + q] * dx + B[(_R_P2 + 1) * Q + q] * dy
-            gy += B[(_R_P2 + 2) * Q + q] * dx + B[(_R_P2 + 3) * Q + q] * dy
-            mx += B[_R_CG2 * Q + q] * nn
-            my += B[(_R_CG2 + 1) * Q + q] * nn
-        G[c] = gx
-        G[Q + c] = gy
-        G[2 * Q + c] = mx
-        G[3 * Q + c] = my
+            G[c] += p00 * dx + p01 * dy
+            G[Q + c] += p10 * dx + p11 * dy
+            G[2 * Q + c] += c0 * nn
+            G[3 * Q + c] += c1 * nn
 
 
 @njit(**_INLINE)

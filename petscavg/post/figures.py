@@ -45,7 +45,7 @@ from ..weights import parse_weights
 from .canvas import (SHAPE_COLOURS, STYLE, Plane, check_png, contour, finite, frame_axes,
                      isometry_range, new_figure, nice, paged, planes, save_png, scale_note,
                      set_title, show_field)
-from .result import Result, run_on_root
+from .result import Result, run_spread
 
 log = logging.getLogger(__name__)
 
@@ -68,27 +68,38 @@ def write_figures(outdir: str, comm=None, *, length_range: Optional[tuple] = Non
                   det_range: Optional[tuple] = None) -> list[str]:
     """Write the PNG figures of the run in ``outdir``; returns their paths (on rank 0).
 
-    Collective: rank 0 draws, the others wait; a failure raises on every rank.
+    Collective: the figures are drawn spread over the ranks; a failure raises on every rank.
     """
-    return run_on_root(comm, lambda: figure_files(outdir, length_range=length_range,
-                                                  det_range=det_range))
+    done = run_spread(comm, figure_tasks(outdir, length_range=length_range,
+                                         det_range=det_range))
+    return None if done is None else [p for paths in done for p in paths]
 
 
 def figure_files(outdir: str, *, length_range: Optional[tuple] = None,
                  det_range: Optional[tuple] = None) -> list[str]:
     """The figures of :func:`write_figures`, drawn by this process alone.  Not collective."""
+    return [p for task in figure_tasks(outdir, length_range=length_range, det_range=det_range)
+            for p in task()]
+
+
+def figure_tasks(outdir: str, *, length_range: Optional[tuple] = None,
+                 det_range: Optional[tuple] = None) -> list:
+    """One independent piece of work per figure (each reads the run itself and returns the
+    paths it wrote, checked not blank), the costliest first, for :func:`run_spread`."""
     import matplotlib
 
-    with matplotlib.rc_context(STYLE), Result(outdir) as result:
-        written = [draw_inputs(result), draw_average(result)]
-        written += draw_deformations(result, length_range=length_range, det_range=det_range)
-        energy = draw_energy(result)
-        if energy:
-            written.append(energy)
-    written = [p for group in written for p in (group if isinstance(group, list) else [group])]
-    for path in written:
-        check_png(path)
-    return written
+    def task(draw, **kwargs):
+        def work() -> list[str]:
+            with matplotlib.rc_context(STYLE), Result(outdir) as result:
+                written = draw(result, **kwargs)
+            written = [written] if isinstance(written, str) else list(written or [])
+            for path in written:
+                check_png(path)
+            return written
+        return work
+
+    return [task(draw_deformations, length_range=length_range, det_range=det_range),
+            task(draw_energy), task(draw_inputs), task(draw_average)]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -16,9 +16,10 @@ What is written into OUTDIR (each module's docstring says how):
 * 3D runs whose input 0 is a NIfTI file: ``average_mask.nii.gz``, ``average_mask_prob.nii.gz``
   and ``deformed_mask_<i>.nii.gz`` on input 0's voxel grid (:mod:`petscavg.post.nifti`).
 
-Only rank 0 reads and writes (serial h5py); the outcome is broadcast, so that a failure on
-rank 0 raises :class:`~petscavg.post.result.PostprocessError` on every rank instead of
-leaving the others waiting.
+The pieces (each figure, the surfaces, the fields on the inputs, the NIfTI volumes) are
+independent: they are spread over the ranks, each read from the files with serial h5py, and
+every outcome is shared, so that a failure on any rank raises on every rank (there as
+:class:`~petscavg.post.result.PostprocessError`) instead of leaving the others waiting.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from typing import Optional
 from ..logs import configure_logging
 from . import figures as pictures
 from . import nifti, surfaces
-from .result import Result, mpi_comm, run_on_root
+from .result import Result, mpi_comm, run_on_root, run_spread
 
 log = logging.getLogger(__name__)
 
@@ -46,26 +47,47 @@ def postprocess(outdir: str, comm=None, figures: bool = True,
     the surfaces and, when input 0 is a NIfTI file, the NIfTI volumes.  ``length_range`` and
     ``det_range`` are the colour ranges of |D Phi|_2 and det D Phi as factors of the isometry
     value (``(0.97, 1.03)`` is the paper's figure 2.4); None picks them from the data.
-    Collective: rank 0 works, then a barrier; a failure raises on every rank.
+    Collective: the pieces are spread over the ranks; a failure raises on every rank.
     """
-    return run_on_root(comm, lambda: _postprocess(outdir, figures, length_range, det_range))
-
-
-def _postprocess(outdir: str, figures: bool, length_range, det_range) -> list[str]:
-    written: list[str] = []
-    if figures:
-        written += pictures.figure_files(outdir, length_range=length_range,
-                                         det_range=det_range)
-    with Result(outdir) as result:
-        dim = result.dim
-        written += nifti.write_input_frames(result)
-        if dim == 3:
-            written += surfaces.write_surfaces(result, picture=figures)
-            if nifti.is_nifti_source(result.sources[0]) and result.input_shapes[0] is not None:
-                written += nifti.write_nifti(result)
+    comm = mpi_comm(comm)
+    # what the run holds decides the pieces; read on rank 0, whose failure ends every rank
+    kind = comm.bcast(run_on_root(comm, lambda: _kind(outdir)), root=0)
+    done = run_spread(comm, _tasks(outdir, kind, figures, length_range, det_range))
+    if done is None:
+        return None
+    written = [p for paths in done for p in paths]
     for path in written:
         log.info("wrote %s", path)
     return written
+
+
+def _kind(outdir: str) -> tuple[int, bool]:
+    """The run's dimension, and whether its input 0 is a NIfTI volume with a raster."""
+    with Result(outdir) as result:
+        return result.dim, (result.dim == 3 and nifti.is_nifti_source(result.sources[0])
+                            and result.input_shapes[0] is not None)
+
+
+def _tasks(outdir: str, kind: tuple[int, bool], figures: bool, length_range,
+           det_range) -> list:
+    """The independent pieces of the post-processing, the costliest first."""
+    dim, nifti_input = kind
+
+    def on_result(work):
+        def run() -> list[str]:
+            with Result(outdir) as result:
+                return list(work(result))
+        return run
+
+    tasks = []
+    if dim == 3:
+        tasks.append(on_result(lambda r: surfaces.write_surfaces(r, picture=figures)))
+    if figures:
+        tasks += pictures.figure_tasks(outdir, length_range=length_range, det_range=det_range)
+    tasks.append(on_result(nifti.write_input_frames))
+    if nifti_input:
+        tasks.append(on_result(nifti.write_nifti))
+    return tasks
 
 
 def _range_arg(text: str) -> tuple:

@@ -1,6 +1,6 @@
 """A finished run as the post-processing sees it: :class:`Result` reads ``OUTDIR/average.h5``
-and ``summary.json`` (layout: :mod:`petscavg.output.fields`), and :func:`run_on_root` runs the
-serial work on rank 0 with its outcome shared by every rank.
+and ``summary.json`` (layout: :mod:`petscavg.output.fields`), and :func:`run_spread` runs
+independent serial pieces of work spread over the ranks, with every outcome shared by all.
 
 Everything in :mod:`petscavg.post` reads the files of a run, never the solver's objects, so it
 can be redone on a finished run (:mod:`petscavg.post.postprocess`).
@@ -134,18 +134,38 @@ def run_on_root(comm, work: Callable[[], object]):
     Rank 0's success or failure is broadcast: on failure rank 0 re-raises its exception and
     every other rank raises PostprocessError with its message, so no rank waits forever.
     """
+    done = run_spread(comm, [work])
+    return None if done is None else done[0]
+
+
+def run_spread(comm, works: list) -> list:
+    """Run the independent serial ``works`` spread over the ranks: work k on rank k mod size.
+
+    Returns, on rank 0, the list of their values in the order of ``works`` (None elsewhere).
+    Collective.  Every rank learns every failure: the rank whose work failed re-raises its
+    exception, the others raise PostprocessError naming the first failure, so no rank waits
+    forever and no rank goes on as if the work were done.
+    """
     comm = mpi_comm(comm)
-    value, error, failure = None, None, None
-    if comm.rank == 0:
+    mine: dict = {}
+    error, failure = None, None
+    for k in range(comm.rank, len(works), comm.size):
         try:
-            value = work()
+            mine[k] = works[k]()
         except Exception as exc:  # reported on every rank below
             error = exc
             failure = f"{type(exc).__name__}: {exc}"
-    failure = comm.bcast(failure, root=0)
-    if failure is not None:
+            break
+    failures = comm.allgather(failure)
+    first = next(((r, f) for r, f in enumerate(failures) if f is not None), None)
+    if first is not None:
         if error is not None:
             raise error
-        raise PostprocessError(f"post-processing failed on rank 0: {failure}")
-    comm.Barrier()
-    return value
+        raise PostprocessError(f"post-processing failed on rank {first[0]}: {first[1]}")
+    parts = comm.gather(mine, root=0)
+    if comm.rank != 0:
+        return None
+    values: dict = {}
+    for part in parts:
+        values.update(part)
+    return [values[k] for k in range(len(works))]

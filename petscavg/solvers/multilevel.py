@@ -384,13 +384,19 @@ class Averager:
                 self.series.add(fields, prm, self._frame_attrs())
                 fields.destroy()
 
+        h0 = None
+        if prm.h0 == "elastic":
+            h0 = [RieszMap(level, prm.sigma, scale=prm.h0_scale, model=problem.hessian_model(i))
+                  for i in range(problem.n_shapes)]
         descent = ReducedDescent(problem, riesz, vsolver, max_it=prm.max_it, gtol=prm.gtol,
-                                 ftol=prm.ftol, monitor=monitor)
+                                 ftol=prm.ftol, monitor=monitor, h0=h0)
         try:
             unfold(problem, us, V)
             outcome = descent.run(us, V)
         finally:
             descent.destroy()
+            for h in h0 or []:
+                h.destroy()
         last = outcome.history[-1]
         summary = LevelSummary(
             level=level.level, nodes=level.n, alternations=outcome.iterations,

@@ -18,6 +18,7 @@ import numpy as np
 from petsc4py import PETSc
 
 from ..model.energy import LevelProblem
+from ..profiling import event
 from .checks import check_ksp
 
 
@@ -46,12 +47,16 @@ class PhaseFieldSolver:
 
     def solve(self, displacements: list, V: PETSc.Vec) -> int:
         """V = argmin E[., displacements]; V on entry is the initial guess."""
+        event("v-assembly").begin()
         self.problem.vsystem(displacements, self.A, self.b)
         if self.boundary_rows is not None:
             self.A.zeroRowsColumns(self.boundary_rows, diag=1.0, x=self._ones, b=self.b)
+        event("v-assembly").end()
+        event("v-solve").begin()
         self.ksp.setOperators(self.A)
         self.ksp.setInitialGuessNonzero(True)
         self.ksp.solve(self.b, V)
+        event("v-solve").end()
         self.iterations = check_ksp(self.ksp, "phase-field system (-v_)")
         return self.iterations
 

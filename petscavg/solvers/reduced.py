@@ -86,24 +86,25 @@ class _Stacked:
 
 
 class _BlockRiesz:
-    """MATPYTHON / PCPYTHON context: R (mult) or R^-1 (apply) on each shape's block."""
+    """MATPYTHON / PCPYTHON context: H_i (mult) or H_i^-1 (apply) on each shape's block i,
+    with H_i = ``maps[i]`` (RieszMap: the metric R or a shape's elastic model)."""
 
-    def __init__(self, riesz: RieszMap, level, n: int, scale: float = 1.0):
-        self.riesz = riesz
+    def __init__(self, maps: list, level, n: int, scale: float = 1.0):
+        self.maps = maps
         self.a = _Stacked(level, n)
         self.b = _Stacked(level, n)
         self.scale = scale  # the objective is scale * J: H0 = scale R keeps steps in units of R
 
     def mult(self, mat, x, y) -> None:
-        for xi, yi in zip(self.a.place(x), self.b.place(y, readonly=False)):
-            self.riesz.mult(xi, yi)
+        for h, xi, yi in zip(self.maps, self.a.place(x), self.b.place(y, readonly=False)):
+            h.mult(xi, yi)
         self.a.reset()
         self.b.reset()
         y.scale(self.scale)
 
     def apply(self, pc, x, y) -> None:
-        for xi, yi in zip(self.a.place(x), self.b.place(y, readonly=False)):
-            self.riesz.apply(xi, yi)
+        for h, xi, yi in zip(self.maps, self.a.place(x), self.b.place(y, readonly=False)):
+            h.apply(xi, yi)
         self.a.reset()
         self.b.reset()
         y.scale(1.0 / self.scale)
@@ -123,7 +124,8 @@ class ReducedDescent:
     prefix = "phi_"
 
     def __init__(self, problem: LevelProblem, riesz: RieszMap, vsolver: PhaseFieldSolver,
-                 *, max_it: int, gtol: float, ftol: float, monitor=None):
+                 *, max_it: int, gtol: float, ftol: float, monitor=None,
+                 h0: list | None = None):
         self.problem = problem
         self.riesz = riesz
         self.vsolver = vsolver
@@ -144,11 +146,13 @@ class ReducedDescent:
         self.v_iterations = 0
         self.last: tuple | None = None  # (energy, terms, length) of the last evaluation
         self.history: list[Iterate] = []
-        self.block = _BlockRiesz(riesz, lev, n)
+        # the initial Hessian: one map per shape (``h0``: e.g. the elastic models), else R
+        self.block = _BlockRiesz(h0 or [riesz] * n, lev, n)
+        self._unscaled = _BlockRiesz(h0 or [riesz] * n, lev, n)
         size = ((n * m, None), (n * m, None))
         self.H0 = PETSc.Mat().createPython(size, self.block, comm=lev.comm)
         self.H0.setUp()
-        self.norm_ctx = _BlockRiesz(riesz, lev, n)
+        self.norm_ctx = _BlockRiesz([riesz] * n, lev, n)  # the stopping test's metric R
         self._dual = self.X.duplicate()
         # the previous iterate and TAO gradient, for the scale of the initial Hessian
         self._x_prev = self.X.duplicate()
@@ -237,7 +241,7 @@ class ReducedDescent:
             tao.setConvergedReason(reason)
 
     def _rescale_h0(self) -> None:
-        """H0 = c R with the Barzilai-Borwein scale c = y^T R^-1 y / s^T y of the last step.
+        """H0 = c H with the Barzilai-Borwein scale c = y^T H^-1 y / s^T y of the last step.
 
         LMVM applies a user initial Hessian as it is (no scalar rescaling): without this the
         quasi-Newton steps keep the scale of the first step, and the line search backtracks
@@ -247,7 +251,7 @@ class ReducedDescent:
         self._tao_gradient.copy(self._y)
         self._y.axpy(-1.0, self._g_prev)
         sy = self._s.dot(self._y)
-        self.norm_ctx.apply(None, self._y, self._dual)
+        self._unscaled.apply(None, self._y, self._dual)
         yry = self._y.dot(self._dual)
         if sy > 0 and yry > 0:
             self.block.scale = yry / sy
@@ -308,6 +312,6 @@ class ReducedDescent:
             obj.destroy()
         for ctx in (self.shapes, self.grads):
             ctx.destroy()
-        for ctx in (self.block, self.norm_ctx):
+        for ctx in (self.block, self._unscaled, self.norm_ctx):
             ctx.free()
 
