@@ -54,8 +54,9 @@ OPTIONS = [
      "with its extension by 1 outside) or natural (the paper's natural boundary condition)"),
     ("h0", str, "elastic", "initial Hessian of the LMVM descent: metric (the H1 metric R of (7.4)) "
      "or elastic (R scaled by -h0_scale plus the elastic stiffness and the Gauss-Newton "
-     "mismatch term at the identity)"),
-    ("h0_scale", float, 1.0, "weight of the metric R in -h0 elastic"),
+     "mismatch term at the identity, on every component) or anisotropic (the same with the "
+     "Gauss-Newton term as the tensor grad v_i grad v_i^T: stiff across the edges only)"),
+    ("h0_scale", float, 1.0, "weight of the metric R in -h0 elastic and anisotropic"),
     ("stop", str, "gradient", "stopping test of a level: gradient (-gtol and -ftol) or change "
      "(the paper's: the change of (V, Phi_i) below -threshold twice)"),
     ("gtol", float, 1e-2, "converged when sqrt(g^T R^-1 g) of dE/du at the optimal V has fallen "
@@ -214,8 +215,8 @@ class Parameters:
             raise UserError(f"-descent {self.descent}: expected reduced, lmvm or sd")
         if self.average_boundary not in ("one", "natural"):
             raise UserError(f"-average_boundary {self.average_boundary}: expected one or natural")
-        if self.h0 not in ("metric", "elastic"):
-            raise UserError(f"-h0 {self.h0}: expected metric or elastic")
+        if self.h0 not in ("metric", "elastic", "anisotropic"):
+            raise UserError(f"-h0 {self.h0}: expected metric, elastic or anisotropic")
         if not self.h0_scale > 0:
             raise UserError(f"-h0_scale {self.h0_scale}: must be positive")
         if self.stop not in ("gradient", "change"):

@@ -184,3 +184,56 @@ def test_lmvm_initial_hessian_applies_the_riesz_map():
     for obj in (b, through_tao, direct, solver, riesz, problem):
         obj.destroy()
     lev.destroy()
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim", [2, 3])
+def test_coupled_model_couples_the_components_by_the_tensor(dim):
+    """-h0 anisotropic: scale R + K[s] + M[w g g^T].  With g = e_0 everywhere the tensor is
+    M[w] on component 0 only: the operator is the componentwise model (w, s) on component 0
+    and (0, s) on the others; with g = (e_0 + e_1)/sqrt 2 it couples 0 and 1 by M[w]/2."""
+    from petscavg.solvers.riesz import CoupledModel
+
+    lev = create_hierarchy(PETSc.COMM_WORLD, dim, 2, 3 if dim == 3 else 4)[-1]
+    shape = lev.wq.shape
+    ncell = lev.num_cells
+    w = np.full((ncell,) + shape, 3.0)
+    s = np.full((ncell,) + shape, 0.7)
+    x = dual_vector(lev)
+
+    def product(op, vec):
+        y = vec.duplicate()
+        op.mult(vec, y)
+        return y.getArray().reshape(-1, dim).copy()
+
+    g = np.zeros((ncell,) + shape + (dim,))
+    g[..., 0] = 1.0
+    coupled = CoupledModel(lev, SIGMA, (w, g, s), scale=2.0)
+    along = RieszMap(lev, SIGMA, scale=2.0, model=(w, s))
+    across = RieszMap(lev, SIGMA, scale=2.0, model=(0.0, s))
+    got = product(coupled, x)
+    assert np.allclose(got[:, 0], product(along, x)[:, 0], rtol=1e-12, atol=1e-12)
+    assert np.allclose(got[:, 1:], product(across, x)[:, 1:], rtol=1e-12, atol=1e-12)
+    for op in (coupled, along, across):
+        op.destroy()
+
+    # a diagonal direction: the (0, 1) block is M[w / 2]
+    g = np.zeros((ncell,) + shape + (dim,))
+    g[..., 0] = g[..., 1] = np.sqrt(0.5)
+    coupled = CoupledModel(lev, SIGMA, (w, g, 0.0 * s), scale=1.0)
+    plain = RieszMap(lev, SIGMA, scale=1.0, model=(0.5 * w, 0.0 * s))
+    only0 = x.duplicate()
+    arr = x.getArray().reshape(-1, dim).copy()
+    arr[:, 1:] = 0.0
+    only0.setArray(arr.ravel())
+    got = product(coupled, only0)
+    # row 1 sees only the coupling M[w/2] x_0; row 0 sees (R + M[w/2]) x_0
+    mass = lev.mass()
+    x0 = lev.da.createGlobalVec()
+    x0.setArray(arr[:, 0].copy())
+    m0 = x0.duplicate()
+    mass.mult(x0, m0)
+    assert np.allclose(got[:, 1], 0.5 * 3.0 * m0.getArray(), rtol=1e-12, atol=1e-12)
+    assert np.allclose(got[:, 0], product(plain, only0)[:, 0], rtol=1e-12, atol=1e-12)
+    for obj in (coupled, plain, only0, x0, m0, x):
+        obj.destroy()

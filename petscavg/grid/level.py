@@ -148,11 +148,12 @@ class Level:
     # assembly of 3^d-stencil contributions
 
     def add_stencil(self, mat: PETSc.Mat, lo: np.ndarray, shape: np.ndarray,
-                    stencil: np.ndarray, dof: int = 1) -> None:
+                    stencil: np.ndarray, dof: int = 1, block: tuple | None = None) -> None:
         """Add stencil contributions of the box [lo, lo + shape) into ``mat`` (ADD_VALUES).
 
         stencil[row, o] couples box node ``row`` with its neighbour at offset o.  With dof > 1
-        the same scalar coupling is added to every component (block-diagonal operator).
+        the same scalar coupling is added to every component (block-diagonal operator), or
+        with ``block`` = (k, l) only to component k of the rows and l of the columns.
         Not collective (assembly is left to the caller).
         """
         lo = np.asarray(lo, dtype=np.int64)
@@ -169,21 +170,23 @@ class Level:
         m, ns = cols.shape
         indptr = np.arange(0, m * ns + 1, ns, dtype=PETSc.IntType)
         vals = np.ascontiguousarray(stencil, dtype=float).ravel()
-        for c in range(dof):
-            r = rows * dof + c
+        for k, c in ([block] if block is not None else [(c, c) for c in range(dof)]):
+            r = rows * dof + k
             cc = np.where(cols >= 0, cols * dof + c, -1)
             mat.setValuesIJV(indptr, cc.ravel().astype(PETSc.IntType), vals,
                              addv=PETSc.InsertMode.ADD_VALUES, rowmap=r.astype(PETSc.IntType))
 
-    def add_weighted(self, mat: PETSc.Mat, mass_weight, stiff_weight) -> None:
+    def add_weighted(self, mat: PETSc.Mat, mass_weight, stiff_weight, dof: int = 1,
+                     block: tuple | None = None) -> None:
         """Add M[m] + K[s] (``kernels.fem.weighted_stencil``: the weights m, s at the Gauss
-        points of the owned cells, arrays or scalars) into the scalar ``mat``.  Not
-        collective (assembly is left to the caller)."""
+        points of the owned cells, arrays or scalars) into ``mat``: the scalar operator, or
+        with dof > 1 the same on every component or on the ``block`` (k, l) only
+        (:meth:`add_stencil`).  Not collective (assembly is left to the caller)."""
         lo = np.array([s for s, _ in self.ranges])
         shape = np.array(self.cell_shape) + 1
         stencil = weighted_stencil(mass_weight, stiff_weight, self.wq, self.N, self.dN,
                                    self.cell_index, lo, shape)
-        self.add_stencil(mat, lo, shape, stencil)
+        self.add_stencil(mat, lo, shape, stencil, dof=dof, block=block)
 
     def _element_stencil(self, element: np.ndarray) -> tuple:
         """Stencil of a constant element matrix summed over the owned cells."""

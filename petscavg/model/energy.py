@@ -88,6 +88,7 @@ class LevelProblem:
         self._corner_weight = CORNER_SHARE * params.a3 * level.h**level.dim / 2**level.dim
         self.weights = np.asarray(params.weights_for(self.n_shapes))
         self.va, self.vb, self.omega, self.edge2, self.omega_nodes = [], [], [], [], []
+        self._input_fields = input_fields  # owned by the caller, alive with the level
         for v_i, chi_i in zip(input_fields, mask_fields):
             vg = level.ghosted(v_i)
             vq = cell_values(vg, level.corner, level.N)
@@ -132,6 +133,19 @@ class LevelProblem:
         stiff = self.weights[i] * self.stretch_modulus() * self.omega[i]
         mass = (2.0 * self.mismatch_factor / self.eps) * (self.va[i] + self.vb[i]) * self.edge2[i]
         return mass, stiff
+
+    def hessian_tensor_model(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The model of :meth:`hessian_model` with the Gauss-Newton term of the mismatch as
+        the tensor it is, 2 gamma / (n eps) (va + vb) grad v_i grad v_i^T, instead of its
+        trace on every component: only motion across the edges of v_i is stiff, motion
+        along them is not.  Returns (w, g, stiffness) at the Gauss points: w (ncell, nq),
+        g = grad v_i (ncell, nq, d) and the elastic stiffness (ncell, nq)."""
+        lev = self.level
+        vg = lev.ghosted(self._input_fields[i])
+        g = np.einsum("ec,qck->eqk", vg[lev.corner], lev.dN)
+        w = (2.0 * self.mismatch_factor / self.eps) * (self.va[i] + self.vb[i])
+        stiff = self.weights[i] * self.stretch_modulus() * self.omega[i]
+        return w, g, stiff
 
     @property
     def mismatch_factor(self) -> float:

@@ -41,7 +41,7 @@ from .. import compat
 from ..model.energy import LevelProblem
 from ..errors import ConvergenceError
 from .defaults import solver_defaults
-from .riesz import RieszMap, RieszPC
+from .riesz import CoupledModel, RieszMap, RieszPC
 
 
 @dataclass
@@ -72,6 +72,15 @@ def configure_lmvm(tao: PETSc.TAO, prefix: str, h0: PETSc.Mat, inverse,
     pc = ksp.getPC()
     pc.setType("python")
     pc.setPythonContext(inverse)
+
+
+def initial_hessian(problem: LevelProblem, i: int, sigma: float, kind: str, scale: float):
+    """Shape i's initial Hessian: scale R + the elastic stiffness + the Gauss-Newton term of
+    the mismatch, on every component (``elastic``) or as the tensor (``anisotropic``)."""
+    lev = problem.level
+    if kind == "anisotropic":
+        return CoupledModel(lev, sigma, problem.hessian_tensor_model(i), scale=scale)
+    return RieszMap(lev, sigma, scale=scale, model=problem.hessian_model(i))
 
 
 class DeformationSolver:
@@ -107,11 +116,9 @@ class DeformationSolver:
         # the initial Hessian of each shape: the metric R, or R scaled plus a model of the
         # energy's Hessian at the identity (elastic stiffness, Gauss-Newton mismatch)
         self.h0 = [riesz] * problem.n_shapes
-        if h0 == "elastic":
-            self.h0 = []
-            for i in range(problem.n_shapes):
-                self.h0.append(RieszMap(lev, riesz.sigma, scale=h0_scale,
-                                        model=problem.hessian_model(i)))
+        if h0 != "metric":
+            self.h0 = [initial_hessian(problem, i, riesz.sigma, h0, h0_scale)
+                       for i in range(problem.n_shapes)]
         if method != "sd":
             for i in range(problem.n_shapes):
                 tao = PETSc.TAO().create(comm=lev.comm)

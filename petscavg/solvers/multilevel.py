@@ -23,7 +23,7 @@ from .. import compat
 from ..errors import check_interrupt
 from ..output import checkpoint
 from ..output import fields as output
-from .deformation import DeformationSolver
+from .deformation import DeformationSolver, initial_hessian
 from ..model.energy import LevelProblem
 from ..grid.level import Level, create_hierarchy
 from ..model.diagnostics import level_fields
@@ -385,8 +385,8 @@ class Averager:
                 fields.destroy()
 
         h0 = None
-        if prm.h0 == "elastic":
-            h0 = [RieszMap(level, prm.sigma, scale=prm.h0_scale, model=problem.hessian_model(i))
+        if prm.h0 != "metric":
+            h0 = [initial_hessian(problem, i, prm.sigma, prm.h0, prm.h0_scale)
                   for i in range(problem.n_shapes)]
         descent = ReducedDescent(problem, riesz, vsolver, max_it=prm.max_it, gtol=prm.gtol,
                                  ftol=prm.ftol, monitor=monitor, h0=h0)

@@ -41,27 +41,7 @@ class RieszMap:
             weighted.assemble()
             self.scalar.axpy(1.0, weighted)
             weighted.destroy()
-        ksp = PETSc.KSP().create(comm=level.comm)
-        ksp.setOptionsPrefix(self.prefix)
-        ksp.setOperators(self.scalar)
-        ksp.setDM(level.da)
-        compat.set_dm_inactive(ksp)
-        ksp.setType("preonly")
-        pc = ksp.getPC()
-        pc.setType("mg")
-        pc.setMGLevels(max(1, level.level - coarsest + 1))
-        # Galerkin coarse operators have no petsc4py setter, and the smoothers of the levels
-        # exist only once PCMG is set up: defaults as options.  Smoothers that do not depend
-        # on the partition (parallel SOR is block-local, and Chebyshev estimates eigenvalues
-        # from a random right-hand side), so that the descent directions are the same on any
-        # number of ranks: damped Jacobi.
-        with solver_defaults(self.prefix, {"pc_mg_galerkin": "both",
-                                           "mg_levels_ksp_type": "richardson",
-                                           "mg_levels_ksp_richardson_scale": "0.6",
-                                           "mg_levels_pc_type": "jacobi"}):
-            ksp.setFromOptions()
-            ksp.setUp()
-        self.ksp = ksp
+        self.ksp = _vcycle(self.prefix, self.scalar, level.da, level.level - coarsest + 1)
         self._in = level.da.createGlobalVec()
         self._out = level.da.createGlobalVec()
         # the dof-d operator as a matrix (for TAO's initial Hessian), applied per component
@@ -95,6 +75,72 @@ class RieszMap:
 
     def destroy(self) -> None:
         for obj in (self.ksp, self.matrix, self.scalar, self._in, self._out):
+            obj.destroy()
+
+
+def _vcycle(prefix: str, operator: PETSc.Mat, dm: PETSc.DM, levels: int,
+            smoother: str = "jacobi") -> PETSc.KSP:
+    """One multigrid V-cycle for ``operator`` on the hierarchy of ``dm``.  Collective.
+
+    Galerkin coarse operators have no petsc4py setter, and the smoothers of the levels exist
+    only once PCMG is set up: defaults as options.  Smoothers that do not depend on the
+    partition (parallel SOR is block-local, and Chebyshev estimates eigenvalues from a random
+    right-hand side), so that the descent directions are the same on any number of ranks:
+    damped (point-block) Jacobi."""
+    ksp = PETSc.KSP().create(comm=operator.getComm())
+    ksp.setOptionsPrefix(prefix)
+    ksp.setOperators(operator)
+    ksp.setDM(dm)
+    compat.set_dm_inactive(ksp)
+    ksp.setType("preonly")
+    pc = ksp.getPC()
+    pc.setType("mg")
+    pc.setMGLevels(max(1, levels))
+    with solver_defaults(prefix, {"pc_mg_galerkin": "both",
+                                  "mg_levels_ksp_type": "richardson",
+                                  "mg_levels_ksp_richardson_scale": "0.6",
+                                  "mg_levels_pc_type": smoother}):
+        ksp.setFromOptions()
+        ksp.setUp()
+    return ksp
+
+
+class CoupledModel:
+    """The initial Hessian scale R + K[s] + M[w g g^T] on the displacements (dof d), with
+    the components coupled by the tensor w g g^T, and its inverse by one V-cycle.  Collective.
+
+    The interface of :class:`RieszMap` (``apply``, ``mult``, ``matrix``, ``destroy``).
+    ``model`` = (w, g, s) at the Gauss points (``LevelProblem.hessian_tensor_model``).
+    """
+
+    prefix = "riesz_"
+
+    def __init__(self, level: Level, sigma: float, model: tuple, coarsest: int = 2,
+                 scale: float = 1.0):
+        self.level = level
+        self.sigma = sigma
+        w, g, stiff = model
+        d = level.dim
+        A = level.dav.createMat()
+        level.add_weighted(A, scale, scale * 0.5 * sigma**2 + stiff, dof=d)
+        for k in range(d):
+            for m in range(d):
+                level.add_weighted(A, w * g[..., k] * g[..., m], 0.0, dof=d, block=(k, m))
+        A.assemble()
+        self.matrix = A
+        self.ksp = _vcycle(self.prefix, A, level.dav, level.level - coarsest + 1,
+                           smoother="pbjacobi")
+
+    def apply(self, dual: PETSc.Vec, primal: PETSc.Vec) -> None:
+        """primal = H^-1 dual (one V-cycle)."""
+        self.ksp.solve(dual, primal)
+        check_ksp(self.ksp, "initial Hessian (-riesz_)")
+
+    def mult(self, x: PETSc.Vec, y: PETSc.Vec) -> None:
+        self.matrix.mult(x, y)
+
+    def destroy(self) -> None:
+        for obj in (self.ksp, self.matrix):
             obj.destroy()
 
 
