@@ -424,10 +424,10 @@ def run(files: list[str], want_help: bool, problems: list[str] | None = None) ->
         _error_line("solver failure", exc, mpi.rank)
         return 3
     except Interrupted as exc:
-        saved = averager.levels_done[-1].level if averager and averager.levels_done else None
-        where = (f"levels up to {saved} are saved in {params.outdir}; resume with the same "
+        saved = averager.saved if averager is not None else None
+        where = (f"{saved} saved in {params.outdir}; resume with the same "
                  f"command and -restart {params.outdir}" if saved is not None
-                 else "no level had finished, nothing to resume")
+                 else "no checkpoint was written yet, nothing to resume")
         _error_line("interrupted", UserError(f"signal {exc.signum}: {where}"), mpi.rank)
         return 128 + exc.signum
     except Exception:

@@ -79,8 +79,11 @@ OPTIONS = [
     ("monitor_output", int, 0, "also write a time series every N alternations (0: never)"),
     ("figures", bool, True, "write PNG figures of the result"),
     ("bench", bool, False, "also measure the triad bandwidth for the performance report"),
+    ("checkpoint_every", int, 20, "alternations between checkpoints within a level (the "
+     "quasi-Newton histories restart there, in every run, so that a restart is exact); "
+     "0: checkpoints after each level only"),
     ("restart", str, "", "continue the interrupted run in this output folder from its last "
-     "finished level (give the same inputs and options as that run)"),
+     "checkpoint (give the same inputs and options as that run)"),
     ("overwrite", bool, False, "replace the files of an earlier run in -outdir (else refused)"),
     ("quiet", bool, False, "print only warnings, errors and the final line (OUTDIR/petscavg.log "
      "has the full log)"),
@@ -138,6 +141,7 @@ class Parameters:
     h0: str = _D["h0"]
     average_boundary: str = _D["average_boundary"]
     h0_scale: float = _D["h0_scale"]
+    checkpoint_every: int = _D["checkpoint_every"]
     gtol: float = _D["gtol"]
     ftol: float = _D["ftol"]
     threshold: float = _D["threshold"]
@@ -227,6 +231,8 @@ class Parameters:
             raise UserError(f"-ftol {self.ftol}: must be non-negative")
         if self.descent_steps < 1:
             raise UserError("-descent_steps must be at least 1")
+        if self.checkpoint_every < 0:
+            raise UserError(f"-checkpoint_every {self.checkpoint_every}: must be 0 or more")
         if self.max_it < 1:
             raise UserError("-max_it must be at least 1")
         if not self.threshold >= 0:

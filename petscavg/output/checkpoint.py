@@ -1,13 +1,20 @@
-"""Checkpoints after every finished level, and the exact restart from them (``-restart``).
+"""Checkpoints, after every finished level and every ``-checkpoint_every`` alternations
+within a level, and the exact restart from them (``-restart``).
 
 A finished level leaves ``average_level<l>.h5`` with V and every displacement in float64
 (bitwise the solver's state) and ``checkpoint.json`` (rank 0, atomic): the level, the
 history and level summaries so far, and a fingerprint of everything the result depends on
 (the parameters that change the fields and the input masks).  Each level starts from the
 previous level's final fields alone (its solvers, quasi-Newton histories and step scales
-are made afresh), so a run restarted from the checkpoint of level l redoes the interrupted
-level from its start and ends with exactly the fields and energies of an uninterrupted run;
-on another number of ranks, up to roundoff.  Work within the interrupted level is lost.
+are made afresh).
+
+Within a level, every ``-checkpoint_every`` alternations the descent forgets its
+quasi-Newton histories (in every run, interrupted or not) and ``checkpoint_fields.h5``
+(V and the displacements, float64) and the ``mid`` entry of ``checkpoint.json`` (the
+alternation, the step scales, the stopping test's memory) are written.  So the state there
+is exactly what the checkpoint holds, and a run restarted from it ends with exactly the
+fields and energies of an uninterrupted run; on another number of ranks, up to roundoff.
+At most ``-checkpoint_every`` alternations of work are lost.
 """
 
 from __future__ import annotations
@@ -58,6 +65,29 @@ def read(outdir: str) -> dict | None:
 
 def level_path(outdir: str, level: int) -> str:
     return os.path.join(outdir, f"average_level{level}.h5")
+
+
+MID_FIELDS = "checkpoint_fields.h5"
+
+
+def write_fields(path: str, level, V: PETSc.Vec, us: list) -> None:
+    """V and the displacements (float64, each rank its owned block) into ``path``, written
+    as ``path``.tmp and renamed once complete.  Collective."""
+    comm = level.comm.tompi4py()
+    tmp = path + ".tmp"
+    n, d = level.n, level.dim
+    slab = tuple(slice(s, e) for s, e in reversed(level.ranges))
+    shape = tuple(e - s for s, e in reversed(level.ranges))
+    with h5py.File(tmp, "w", driver="mpio", comm=comm) as f:
+        f.create_dataset("V", (n,) * d, dtype="f8")[slab] = V.getArray(readonly=True).reshape(
+            shape)
+        for i, u in enumerate(us):
+            dset = f.create_dataset(f"displacement_{i}", (n,) * d + (d,), dtype="f8")
+            dset[slab] = u.getArray(readonly=True).reshape(shape + (d,))
+    comm.Barrier()
+    if comm.rank == 0:
+        os.replace(tmp, path)
+    comm.Barrier()
 
 
 def load_fields(path: str, level, n_shapes: int) -> tuple[PETSc.Vec, list]:

@@ -215,7 +215,8 @@ def write_summary(path: str, summary: dict, comm) -> None:
 # The output folder: created and checked before a run, never holding another run's files
 
 # every file a run writes in its output folder (this module, post/), as patterns of names
-RUN_FILES = re.compile(r"""^(?:summary\.json|checkpoint\.json|petscavg\.log|monitor\.xdmf
+RUN_FILES = re.compile(r"""^(?:summary\.json|checkpoint\.json|checkpoint_fields\.h5(?:\.tmp)?
+    |petscavg\.log|monitor\.xdmf
     |average(?:_level\d+)?\.(?:h5|xdmf)
     |(?:inputs|deformations)(?:_\d+)?\.png|(?:average|energy|surfaces)\.png|surfaces\.json
     |average_surface\.(?:stl|ply|vtu)|input_\d+_surface\.vtu|input_frame_\d+\.h5

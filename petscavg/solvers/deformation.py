@@ -120,18 +120,39 @@ class DeformationSolver:
             self.h0 = [initial_hessian(problem, i, riesz.sigma, h0, h0_scale)
                        for i in range(problem.n_shapes)]
         if method != "sd":
-            for i in range(problem.n_shapes):
-                tao = PETSc.TAO().create(comm=lev.comm)
-                tao.setOptionsPrefix(self.prefix)
-                tao.setType("lmvm")
-                tao.setObjectiveGradient(self._objective_gradient, self.gradient)
-                tao.setMaximumIterations(steps)
-                tao.setTolerances(gatol=0.0, grtol=0.0, gttol=0.0)
-                tao.setMonitor(self._monitor)
-                tao.setSolution(self._x)
-                configure_lmvm(tao, self.prefix, self.h0[i].matrix, RieszPC(self.h0[i]),
-                               {"tao_lmvm_recycle": "true" if self.recycle else "false"})
-                self.taos.append(tao)
+            self.taos = [self._new_tao(i) for i in range(problem.n_shapes)]
+
+    def _new_tao(self, i: int) -> PETSc.TAO:
+        tao = PETSc.TAO().create(comm=self.problem.level.comm)
+        tao.setOptionsPrefix(self.prefix)
+        tao.setType("lmvm")
+        tao.setObjectiveGradient(self._objective_gradient, self.gradient)
+        tao.setMaximumIterations(self.steps)
+        tao.setTolerances(gatol=0.0, grtol=0.0, gttol=0.0)
+        tao.setMonitor(self._monitor)
+        tao.setSolution(self._x)
+        configure_lmvm(tao, self.prefix, self.h0[i].matrix, RieszPC(self.h0[i]),
+                       {"tao_lmvm_recycle": "true" if self.recycle else "false"})
+        return tao
+
+    def restart_histories(self) -> None:
+        """Forget the quasi-Newton histories: every shape's TAO made afresh, as a descent
+        set up from :meth:`state` is.  What remains of the descent is its :meth:`state`
+        (the step scales), so that a level continued from a checkpoint goes on exactly as
+        one that was never interrupted.  Collective."""
+        for i, tao in enumerate(self.taos):
+            tao.destroy()
+            self.taos[i] = self._new_tao(i)
+
+    def state(self) -> dict:
+        """What the next descents depend on besides u and V (after restart_histories)."""
+        return {"tau": list(self.tau), "descents": list(self.descents),
+                "evaluations": self.evaluations}
+
+    def set_state(self, state: dict) -> None:
+        self.tau = [float(t) for t in state["tau"]]
+        self.descents = [int(k) for k in state["descents"]]
+        self.evaluations = int(state["evaluations"])
 
     def _objective_gradient(self, tao, x, g) -> float:
         i = self.current

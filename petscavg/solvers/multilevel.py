@@ -134,6 +134,7 @@ class Averager:
         self.levels: list[Level] = []
         self.resume: dict | None = None  # a checkpoint to continue from (-restart)
         self.fingerprint = checkpoint.fingerprint(params, shapes)
+        self.saved: str | None = None  # what the newest checkpoint holds, for the user
 
     def run(self, write: bool = True) -> dict:
         prm = self.params
@@ -145,24 +146,39 @@ class Averager:
         if write and prm.monitor_output > 0:
             self.series = output.TimeSeries(prm.outdir, self.comm.tompi4py())
         first = 0
-        if self.resume is not None:  # continue after the checkpoint's level
-            done = self.resume["level"]
-            first = [lv.level for lv in levels].index(done) + 1
+        mid = None
+        if self.resume is not None:  # continue from the checkpoint
             self.levels_done = [LevelSummary(**lv) for lv in self.resume["levels"]]
             self.history = [Alternation(**h) for h in self.resume["history"]]
-            V, us = checkpoint.load_fields(checkpoint.level_path(prm.outdir, done),
-                                           levels[first - 1], len(self.shapes))
-            if first == len(levels):
-                self.result = {"V": V, "displacements": us, "level": levels[-1]}
+            mid = self.resume.get("mid")
+            numbers = [lv.level for lv in levels]
+            if mid is not None:  # within a level: its fields at the checkpoint's alternation
+                first = numbers.index(mid["level"])
+                V_prev, u_prev = checkpoint.load_fields(
+                    os.path.join(prm.outdir, checkpoint.MID_FIELDS), levels[first],
+                    len(self.shapes))
+                log.info(f"restart: level {mid['level']} from alternation {mid['iteration']}"
+                         f" (the checkpoint in {prm.outdir})")
+                self.saved = f"level {mid['level']} up to alternation {mid['iteration']}"
             else:
-                V_prev, u_prev = self._prolongate(levels[first - 1], levels[first], V, us)
-            log.info(f"restart: levels {levels[0].level}..{done} from the checkpoint in "
-                     f"{prm.outdir}")
+                done = self.resume["level"]
+                first = numbers.index(done) + 1
+                V, us = checkpoint.load_fields(checkpoint.level_path(prm.outdir, done),
+                                               levels[first - 1], len(self.shapes))
+                if first == len(levels):
+                    self.result = {"V": V, "displacements": us, "level": levels[-1]}
+                else:
+                    V_prev, u_prev = self._prolongate(levels[first - 1], levels[first], V, us)
+                log.info(f"restart: levels {levels[0].level}..{done} from the checkpoint in "
+                         f"{prm.outdir}")
+                self.saved = f"levels up to {done}"
+        self._write = write
         try:
             for k, level in enumerate(levels):
                 if k < first:
                     continue
-                V, us, inputs, masks, summary = self._run_level(level, V_prev, u_prev)
+                V, us, inputs, masks, summary = self._run_level(
+                    level, V_prev, u_prev, mid if k == first else None)
                 self.levels_done.append(summary)
                 finest = k == len(levels) - 1
                 if write:
@@ -180,10 +196,7 @@ class Averager:
                     event("output").end()
                 destroy_all(inputs + masks)
                 if write:
-                    checkpoint.write(prm.outdir, {
-                        "fingerprint": self.fingerprint, "level": level.level,
-                        "levels": [asdict(lv) for lv in self.levels_done],
-                        "history": [asdict(h) for h in self.history]}, self.comm.tompi4py())
+                    self._checkpoint()
                     check_interrupt(self.comm.tompi4py())
                 if finest:
                     self.result = {"V": V, "displacements": us, "level": level}
@@ -194,6 +207,21 @@ class Averager:
         finally:
             self.seconds = time.perf_counter() - t_start
         return self.summary()
+
+    def _checkpoint(self, mid: dict | None = None) -> None:
+        """checkpoint.json: the finished levels and, within a level, ``mid``.  Collective."""
+        state = {"fingerprint": self.fingerprint,
+                 "level": self.levels_done[-1].level if self.levels_done else None,
+                 "levels": [asdict(lv) for lv in self.levels_done],
+                 "history": [asdict(h) for h in self.history]}
+        if mid is not None:
+            state["mid"] = mid
+        checkpoint.write(self.params.outdir, state, self.comm.tompi4py())
+        self.saved = (f"level {mid['level']} up to alternation {mid['iteration']}"
+                      if mid is not None else f"levels up to {state['level']}")
+        stale = os.path.join(self.params.outdir, checkpoint.MID_FIELDS)
+        if mid is None and self.comm.rank == 0 and os.path.exists(stale):
+            os.remove(stale)  # the level's own file supersedes it
 
     def _frame_attrs(self) -> dict:
         attrs = {}
@@ -223,7 +251,8 @@ class Averager:
         V.destroy()
         return Vf, ufs
 
-    def _run_level(self, level: Level, V: PETSc.Vec | None, us: list):
+    def _run_level(self, level: Level, V: PETSc.Vec | None, us: list,
+                   mid: dict | None = None):
         prm = self.params
         t_level = time.perf_counter()
         eps = prm.eps_factor * level.h
@@ -258,15 +287,23 @@ class Averager:
         u_old = [u.duplicate() for u in us]
         converged, reason = False, "DIVERGED_MAXITS"
         quiet = 0  # consecutive alternations with a change below the threshold
-        it = 0
+        it = start = 0
         min_det: list = []
         energy = previous = math.nan
         norms: list = []
         evaluations = v_total = 0
         seconds: list = []
+        every = prm.checkpoint_every if prm.descent != "sd" else 0
+        if mid is not None:  # continue where the checkpoint was taken
+            start, quiet, previous = mid["iteration"], mid["quiet"], mid["previous"]
+            norms, v_total = list(mid["norms"]), mid["v_iterations"]
+            problem.evaluations = mid["problem_evaluations"]
+            descent.set_state(mid["descent"])
+            t_level -= mid["seconds"]
         try:
-            unfold(problem, us, V)
-            for it in range(1, prm.max_it + 1):
+            if mid is None:
+                unfold(problem, us, V)
+            for it in range(start + 1, prm.max_it + 1):
                 t0 = time.perf_counter()
                 V.copy(V_old)
                 for u, uo in zip(us, u_old):
@@ -331,6 +368,18 @@ class Averager:
                 if all(r.iterations == 0 for r in reports) and not decrease > 0:
                     reason = "DIVERGED_STALLED"  # no shape moved and the energy did not fall
                     break
+                if every and it % every == 0 and it < prm.max_it:
+                    # the histories restart here in every run: the checkpoint is the state
+                    descent.restart_histories()
+                    if self._write:
+                        checkpoint.write_fields(
+                            os.path.join(prm.outdir, checkpoint.MID_FIELDS), level, V, us)
+                        self._checkpoint({
+                            "level": level.level, "iteration": it, "quiet": quiet,
+                            "previous": previous, "norms": norms, "v_iterations": v_total,
+                            "problem_evaluations": problem.evaluations,
+                            "descent": descent.state(),
+                            "seconds": time.perf_counter() - t_level})
         finally:
             V_old.destroy()
             destroy_all(u_old)
