@@ -99,13 +99,16 @@ def load_shapes(params, comm) -> list:
     return shapes
 
 
-def performance(mpi, params) -> dict:
-    """Peak memory per rank, kernel throughput and (with -bench) the triad bandwidth."""
+def performance(mpi, params, n_shapes: int, dim: int) -> dict:
+    """Peak memory per rank (and the estimate made before the run), kernel throughput and
+    (with -bench) the triad bandwidth."""
+    from .inputs.memory import estimate_mb
     from .output.performance import peak_memory_mb, triad_bandwidth
     from .model.energy import KERNEL_STATS as k
 
     perf = {
         "peak_memory_mb_per_rank": mpi.allgather(peak_memory_mb()),
+        "estimated_memory_mb_per_rank": estimate_mb(params.level, dim, n_shapes, mpi.size),
         "kernel_calls_per_rank": mpi.allgather(k.calls),
         "kernel_points_per_rank": mpi.allgather(k.points),
         "kernel_seconds_per_rank": mpi.allgather(k.seconds),
@@ -401,7 +404,7 @@ def run(files: list[str], want_help: bool, problems: list[str] | None = None) ->
         if unconverged and mpi.rank == 0:
             log.warning("petscavg: warning: not converged on level " + ", ".join(unconverged)
                         + f" (stopping test -stop {params.stop}); see summary.json")
-        summary["performance"] = performance(mpi, params)
+        summary["performance"] = performance(mpi, params, len(shapes), shapes[0].dim)
         summary["complete"] = False  # until the pictures and surfaces are written too
         path = os.path.join(params.outdir, "summary.json")
         output.write_summary(path, summary, mpi)

@@ -4,8 +4,10 @@ SIGTERM, and the exact restart."""
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
+import time
 
 import shutil
 
@@ -29,57 +31,73 @@ def _energies(out):
         return [h["energy"] for h in json.load(f)["history"]]
 
 
-def _interrupt(out, ranks: int = 1, at: str = "L6 it   3"):
-    """Start a run, SIGTERM it once the line starting with ``at`` is printed; its output."""
-    cmd, env = cli_command([*RUN, "-outdir", str(out)], ranks)
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+def _newest_checkpoint(out):
+    try:
+        with open(out / "checkpoint.json", encoding="utf-8") as f:
+            return json.load(f)
+    except (OSError, ValueError):  # not written yet (it is replaced atomically)
+        return None
+
+
+def _interrupt(out, ranks: int, ready, extra=()):
+    """Start a run and SIGTERM it once ``ready(checkpoint)`` holds for its newest checkpoint
+    (the file, not the launcher's late forwarded lines, tells where the run is); its
+    return code and stderr."""
+    cmd, env = cli_command([*RUN, *extra, "-outdir", str(out)], ranks)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             env=env)
-    lines = []
-    for line in proc.stdout:
-        lines.append(line)
-        if line.startswith(at):
+    deadline = time.monotonic() + 300
+    while proc.poll() is None and time.monotonic() < deadline:
+        state = _newest_checkpoint(out)
+        if state is not None and ready(state):
             proc.send_signal(signal.SIGTERM)
             break
-    out_rest, err = proc.communicate(timeout=300)
-    return proc.returncode, "".join(lines) + out_rest, err
+        time.sleep(0.02)
+    _, err = proc.communicate(timeout=300)
+    return proc.returncode, err
 
 
-# SIGTERM early in level 6 (the newest checkpoint: level 5 finished) or after its alternation
-# 25 (the newest: level 6 at alternation 20, the default -checkpoint_every)
-CUTS = {"level": ("L6 it   3", "levels up to 5 saved", "restart: levels 5..5"),
-        "mid": ("L6 it  25", "level 6 up to alternation 20 saved",
-                "restart: level 6 from alternation 20")}
+# SIGTERM once level 5 is saved (the newest checkpoint is then level 5 or level 6 at
+# alternation 20), or once level 6 has its first checkpoint with -checkpoint_every 10 (the
+# newest then is a multiple of 10 within level 6)
+CUTS = {
+    "level": (lambda c: c.get("level") == 5 and "mid" not in c, [],
+              r"(levels up to 5|level 6 up to alternation 20) saved",
+              r"restart: (levels 5\.\.5|level 6 from alternation 20)"),
+    "mid": (lambda c: (c.get("mid") or {}).get("level") == 6, ["-checkpoint_every", "10"],
+            r"level 6 up to alternation \d*0 saved", r"restart: level 6 from alternation \d*0"),
+}
 
 
-@pytest.mark.parametrize("ranks, cut", [(1, "level"), (1, "mid"), (2, "mid")])
-def test_sigterm_then_restart_gives_the_uninterrupted_result(tmp_path, ranks, cut):
+@pytest.mark.parametrize("ranks, where", [(1, "level"), (1, "mid"), (2, "mid")])
+def test_sigterm_then_restart_gives_the_uninterrupted_result(tmp_path, ranks, where):
     """Bitwise the fields and energies of an uninterrupted run on the same number of ranks;
     on the other number of ranks, to roundoff."""
-    at, saved, resumed = CUTS[cut]
-    whole, cutdir = tmp_path / "whole", tmp_path / "cut"
-    result = run_cli([*RUN, "-outdir", str(whole)], ranks=ranks, timeout=600)
+    ready, extra, saved, resumed = CUTS[where]
+    run = [*RUN, *extra]
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    result = run_cli([*run, "-outdir", str(whole)], ranks=ranks, timeout=600)
     assert result.returncode == 0, result.stderr
-    assert "L6 it  25" in result.stdout  # the level is long enough to be cut there
+    assert "L6 it  40" in result.stdout  # the level is long enough to be cut in it
 
-    rc, out, err = _interrupt(cutdir, ranks, at)
+    rc, err = _interrupt(cut, ranks, ready, extra)
     # every rank exits with 128 + 15; mpirun, signalled itself, returns its own non-zero code
     assert rc == 128 + signal.SIGTERM if ranks == 1 else rc != 0, (rc, err)
     lines = [ln for ln in err.splitlines() if ln.startswith("petscavg:")]
     assert len(lines) == 1 and "interrupted" in lines[0], err
-    assert f"{saved} in {cutdir}" in lines[0] and "-restart" in lines[0]
-    assert "Traceback" not in err
-    assert not (cutdir / "summary.json").exists() and not (cutdir / "average.h5").exists()
-    assert (cutdir / "checkpoint_fields.h5").exists() == (cut == "mid")
+    assert re.search(saved + f" in {re.escape(str(cut))}", lines[0]), lines[0]
+    assert "-restart" in lines[0] and "Traceback" not in err
+    assert not (cut / "summary.json").exists() and not (cut / "average.h5").exists()
+    assert (cut / "checkpoint_fields.h5").exists() == ("up to alternation" in lines[0])
     elsewhere = tmp_path / "elsewhere"
-    shutil.copytree(cutdir, elsewhere)
-    cut = cutdir
+    shutil.copytree(cut, elsewhere)
 
     # another parameter set is refused; then the same command with -restart finishes
-    other = run_cli([*RUN, "-gamma", "2e7", "-restart", str(cut)], ranks=ranks, timeout=300)
+    other = run_cli([*run, "-gamma", "2e7", "-restart", str(cut)], ranks=ranks, timeout=300)
     assert other.returncode == 2 and "checkpoint is of another case" in other.stderr
-    again = run_cli([*RUN, "-restart", str(cut)], ranks=ranks, timeout=600)
+    again = run_cli([*run, "-restart", str(cut)], ranks=ranks, timeout=600)
     assert again.returncode == 0, again.stderr
-    assert resumed in again.stdout
+    assert re.search(resumed, again.stdout), again.stdout
     assert not (cut / "checkpoint_fields.h5").exists()  # superseded by the level's file
 
     a, b = _fields(whole), _fields(cut)
@@ -87,7 +105,7 @@ def test_sigterm_then_restart_gives_the_uninterrupted_result(tmp_path, ranks, cu
         assert np.array_equal(a[key], b[key]), key  # bitwise
     assert _energies(whole) == _energies(cut)
 
-    moved = run_cli([*RUN, "-restart", str(elsewhere)], ranks=3 - ranks, timeout=600)
+    moved = run_cli([*run, "-restart", str(elsewhere)], ranks=3 - ranks, timeout=600)
     assert moved.returncode == 0, moved.stderr
     c = _fields(elsewhere)
     for key in FIELDS:  # roundoff of the other partition, grown over a level (measured 2e-6)

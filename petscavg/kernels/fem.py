@@ -211,19 +211,12 @@ def corner_volume(u, corner, h, omega, weight, r, s, want, grad):
                 lo = corner[e, a & ~(1 << k)]
                 for i in range(d):
                     F[i, k] = (u[hi, i] - u[lo, i]) * inv_h + (1.0 if i == k else 0.0)
-            if d == 2:
-                C[0, 0] = F[1, 1]
-                C[0, 1] = -F[1, 0]
-                C[1, 0] = -F[0, 1]
-                C[1, 1] = F[0, 0]
-                det = F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]
-            else:
-                for i in range(3):
-                    i1, i2 = (i + 1) % 3, (i + 2) % 3
-                    for j in range(3):
-                        j1, j2 = (j + 1) % 3, (j + 2) % 3
-                        C[i, j] = F[i1, j1] * F[i2, j2] - F[i1, j2] * F[i2, j1]
-                det = F[0, 0] * C[0, 0] + F[0, 1] * C[0, 1] + F[0, 2] * C[0, 2]
+            for i in range(3):  # 3D (2D is _corner_volume_2d)
+                i1, i2 = (i + 1) % 3, (i + 2) % 3
+                for j in range(3):
+                    j1, j2 = (j + 1) % 3, (j + 2) % 3
+                    C[i, j] = F[i1, j1] * F[i2, j2] - F[i1, j2] * F[i2, j1]
+            det = F[0, 0] * C[0, 0] + F[0, 1] * C[0, 1] + F[0, 2] * C[0, 2]
             if det < best:
                 best = det
             if not det > 0.0:
