@@ -52,6 +52,9 @@ OPTIONS = [
      "deformations of the reduced energy min_V E (V solved in every evaluation)"),
     ("average_boundary", str, "one", "V on the boundary of Omega: one (V = 1 there, continuous "
      "with its extension by 1 outside) or natural (the paper's natural boundary condition)"),
+    ("composition", str, "q1", "V o Phi_i in the mismatch: q1 (the bilinear V, the paper's) or "
+     "c1 (V's quadratic B-spline quasi-interpolant: the mismatch is smooth in the deformations; "
+     "2D only)"),
     ("h0", str, "elastic", "initial Hessian of the LMVM descent: metric (the H1 metric R of (7.4)) "
      "or elastic (R scaled by -h0_scale plus the elastic stiffness and the Gauss-Newton "
      "mismatch term at the identity, on every component) or anisotropic (the same with the "
@@ -140,6 +143,7 @@ class Parameters:
     stop: str = _D["stop"]
     h0: str = _D["h0"]
     average_boundary: str = _D["average_boundary"]
+    composition: str = _D["composition"]
     h0_scale: float = _D["h0_scale"]
     checkpoint_every: int = _D["checkpoint_every"]
     gtol: float = _D["gtol"]
@@ -219,6 +223,8 @@ class Parameters:
             raise UserError(f"-descent {self.descent}: expected reduced, lmvm or sd")
         if self.average_boundary not in ("one", "natural"):
             raise UserError(f"-average_boundary {self.average_boundary}: expected one or natural")
+        if self.composition not in ("q1", "c1"):
+            raise UserError(f"-composition {self.composition}: expected q1 or c1")
         if self.h0 not in ("metric", "elastic", "anisotropic"):
             raise UserError(f"-h0 {self.h0}: expected metric, elastic or anisotropic")
         if not self.h0_scale > 0:

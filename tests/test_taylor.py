@@ -31,15 +31,20 @@ def test_density_derivative(dim, material):
     assert np.all(orders > 1.9), orders
 
 
+# V o Phi by the bilinear V (2D and 3D) and by its C1 reconstruction (2D)
+COMPOSITIONS = [(2, "q1"), (2, "c1"), (3, "q1")]
+
+
 @pytest.mark.mpi
-@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dim, composition", COMPOSITIONS)
 @pytest.mark.parametrize("homogeneous", [False, True])
-def test_shape_energy_gradient(dim, homogeneous):
+def test_shape_energy_gradient(dim, composition, homogeneous):
     """d/du (lambda W + gamma/n F) at a deformation away from the identity, both terms."""
     level = 4 if dim == 2 else 3
     problem, lev, params = small_problem(
         dim, level, elastic_domain="homogeneous" if homogeneous else "object",
-        gamma=1.0, a1=1.0, a2=0.5 if dim == 3 else 0.0, a3=1.0, mu=1.0)
+        gamma=1.0, a1=1.0, a2=0.5 if dim == 3 else 0.0, a3=1.0, mu=1.0,
+        composition=composition)
     u = smooth_displacement(lev, 0.03, seed=2)  # |D u| about 0.2: far from id, no fold
     du = smooth_displacement(lev, 1.0, seed=3)
     V = smooth_scalar(lev)
@@ -60,11 +65,12 @@ def test_shape_energy_gradient(dim, homogeneous):
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("dim", [2, 3])
-def test_phase_field_gradient(dim):
+@pytest.mark.parametrize("dim, composition", COMPOSITIONS)
+def test_phase_field_gradient(dim, composition):
     """The v-system is the Hessian of E in V: E(V + t dV) - E(V) - t (2 (A V - b), dV) = O(t^2)."""
     level = 4 if dim == 2 else 3
-    problem, lev, params = small_problem(dim, level, gamma=10.0, mu=0.5)
+    problem, lev, params = small_problem(dim, level, gamma=10.0, mu=0.5,
+                                         composition=composition)
     us = [smooth_displacement(lev, 0.03, seed=s) for s in (5, 6)]
     V, dV = smooth_scalar(lev, 7), smooth_scalar(lev, 8)
     A, b = problem.create_vsystem()

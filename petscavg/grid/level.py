@@ -19,10 +19,12 @@ from ..kernels.fem import weighted_stencil
 from ..kernels.quadrature import corners, gauss_rule, q1_basis, reference_matrices
 
 
-def stencil_offsets(dim: int) -> np.ndarray:
-    """The 3^d neighbour offsets (3^d, d); offset o has index sum_k (o_k + 1) 3^k."""
-    o = np.arange(3**dim)
-    return np.stack([(o // 3**k) % 3 - 1 for k in range(dim)], axis=1)
+def stencil_offsets(dim: int, radius: int = 1) -> np.ndarray:
+    """The (2r + 1)^d neighbour offsets ((2r + 1)^d, d) of radius r; offset o has index
+    sum_k (o_k + r) (2r + 1)^k."""
+    width = 2 * radius + 1
+    o = np.arange(width**dim)
+    return np.stack([(o // width**k) % width - radius for k in range(dim)], axis=1)
 
 
 class Level:
@@ -148,24 +150,26 @@ class Level:
     # assembly of 3^d-stencil contributions
 
     def add_stencil(self, mat: PETSc.Mat, lo: np.ndarray, shape: np.ndarray,
-                    stencil: np.ndarray, dof: int = 1, block: tuple | None = None) -> None:
+                    stencil: np.ndarray, dof: int = 1, block: tuple | None = None,
+                    radius: int = 1) -> None:
         """Add stencil contributions of the box [lo, lo + shape) into ``mat`` (ADD_VALUES).
 
-        stencil[row, o] couples box node ``row`` with its neighbour at offset o.  With dof > 1
-        the same scalar coupling is added to every component (block-diagonal operator), or
-        with ``block`` = (k, l) only to component k of the rows and l of the columns.
-        Not collective (assembly is left to the caller).
+        stencil[row, o] couples box node ``row`` with its neighbour at offset o
+        (:func:`stencil_offsets` of ``radius``).  With dof > 1 the same scalar coupling is
+        added to every component (block-diagonal operator), or with ``block`` = (k, l) only
+        to component k of the rows and l of the columns.  Not collective (assembly is left
+        to the caller).
         """
         lo = np.asarray(lo, dtype=np.int64)
         shape = np.asarray(shape, dtype=np.int64)
-        d = self.dim
-        ext = self.box_index(lo - 1, shape + 2)  # the box and its neighbours
-        inner = tuple(slice(1, 1 + shape[k]) for k in reversed(range(d)))
+        d, r = self.dim, radius
+        ext = self.box_index(lo - r, shape + 2 * r)  # the box and its neighbours
+        inner = tuple(slice(r, r + shape[k]) for k in reversed(range(d)))
         rows = ext[inner].ravel()
-        offs = stencil_offsets(d)
+        offs = stencil_offsets(d, r)
         cols = np.empty((rows.size, offs.shape[0]), dtype=np.int64)
         for o, off in enumerate(offs):
-            sl = tuple(slice(1 + off[k], 1 + off[k] + shape[k]) for k in reversed(range(d)))
+            sl = tuple(slice(r + off[k], r + off[k] + shape[k]) for k in reversed(range(d)))
             cols[:, o] = ext[sl].ravel()
         m, ns = cols.shape
         indptr = np.arange(0, m * ns + 1, ns, dtype=PETSc.IntType)

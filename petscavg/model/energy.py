@@ -25,7 +25,8 @@ from petsc4py import PETSc
 
 from .composition import BoxGather
 from ..grid.level import Level
-from ..kernels import assembly
+from ..errors import UserError
+from ..kernels import assembly, smooth
 from ..kernels.elasticity import density
 from ..kernels.fem import cell_values, corner_volume, gradient_norm2
 
@@ -79,6 +80,10 @@ class LevelProblem:
         self.level = level
         self.params = params
         self.n_shapes = len(input_fields)
+        # V o Phi_i: the bilinear V, or its C1 reconstruction (kernels.smooth, 2D)
+        self.c1 = params.composition == "c1"
+        if self.c1 and level.dim != 2:
+            raise UserError("-composition c1 is built for 2D inputs only; use q1 in 3D")
         self.eps = params.eps_factor * level.h
         self.material = (params.a1, params.a2, params.a3, params.p, params.q, params.r,
                          params.s)
@@ -88,6 +93,7 @@ class LevelProblem:
         self._corner_weight = CORNER_SHARE * params.a3 * level.h**level.dim / 2**level.dim
         self.weights = np.asarray(params.weights_for(self.n_shapes))
         self.va, self.vb, self.omega, self.edge2, self.omega_nodes = [], [], [], [], []
+        self._zero_q = np.zeros((level.num_cells, level.wq.size)) if self.c1 else None
         self._input_fields = input_fields  # owned by the caller, alive with the level
         for v_i, chi_i in zip(input_fields, mask_fields):
             vg = level.ghosted(v_i)
@@ -154,10 +160,16 @@ class LevelProblem:
 
     # -----------------------------------------------------------------------------------------
 
-    def _box_values(self, i: int, ug: np.ndarray, V: PETSc.Vec):
+    def _bounds(self, ug: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The grid nodes V o Phi reads at the deformed points (hi < lo: none)."""
         lev = self.level
-        lo, hi = assembly.target_bounds(ug, lev.corner, lev.x0, lev.xq, lev.N, lev.dim,
-                                        lev.h, lev.n)
+        if self.c1:
+            return smooth.bounds_2d(ug, lev.corner, lev.x0, lev.xq, lev.N, lev.h, lev.n)
+        return assembly.target_bounds(ug, lev.corner, lev.x0, lev.xq, lev.N, lev.dim, lev.h,
+                                      lev.n)
+
+    def _box_values(self, i: int, ug: np.ndarray, V: PETSc.Vec):
+        lo, hi = self._bounds(ug)
         lo, shape = self.gathers[i].box(lo, hi)
         return self.gathers[i].gather(V), lo, shape
 
@@ -199,10 +211,17 @@ class LevelProblem:
         want = grad is not None
         g = np.zeros((lev.num_ghost, lev.dim, 2)) if want else np.zeros((1, lev.dim, 2))
         t0 = time.perf_counter()
+        # with the C1 composition the Q1 kernel gives the elastic part alone (va = vb = 0)
+        va, vb = (self._zero_q, self._zero_q) if self.c1 else (self.va[i], self.vb[i])
         w, f, mindet = assembly.shape_energy(
             ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, lev.dN, self.omega[i],
-            self.va[i], self.vb[i], vbox, lo, shape, lev.dim, lev.h, lev.n,
-            self._gauss_material, want, g)
+            va, vb, vbox, lo, shape, lev.dim, lev.h, lev.n, self._gauss_material, want, g)
+        if self.c1:
+            gm = np.zeros((lev.num_ghost, lev.dim)) if want else np.zeros((1, lev.dim))
+            f = smooth.mismatch_2d(ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, self.va[i],
+                                   self.vb[i], vbox, lo, shape, lev.h, lev.n, want, gm)
+            if want:
+                g[:, :, 1] += gm
         gc = np.zeros((lev.num_ghost, lev.dim)) if want else np.zeros((1, lev.dim))
         wc, corner_det = corner_volume(ug, lev.corner, lev.h, self.omega_nodes[i],
                                        self._corner_weight, self.params.r, self.params.s,
@@ -270,7 +289,14 @@ class LevelProblem:
     # -----------------------------------------------------------------------------------------
 
     def create_vsystem(self) -> tuple[PETSc.Mat, PETSc.Vec]:
-        """Matrix and right-hand side for :meth:`vsystem`.  Collective."""
+        """Matrix and right-hand side for :meth:`vsystem` (the C1 composition couples nodes
+        two apart: the pattern of a stencil of width 2).  Collective."""
+        if self.c1:
+            wide = self.level.da.duplicate(stencil_width=2)
+            A = wide.createMat()
+            wide.destroy()
+            A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+            return A, self.level.da.createGlobalVec()
         return self.length_matrix.duplicate(copy=True), self.level.da.createGlobalVec()
 
     def vsystem(self, displacements: list, A: PETSc.Mat, b: PETSc.Vec) -> None:
@@ -286,22 +312,30 @@ class LevelProblem:
         d = lev.dim
         # start from mu (eps K + M / 4 eps): it has the full stencil pattern, so the mismatch
         # terms below only add into existing entries
-        self.length_matrix.copy(A, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+        if self.c1:
+            A.zeroEntries()
+            A.axpy(1.0, self.length_matrix, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+        else:
+            self.length_matrix.copy(A, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
         b.set(0.0)
         scale = self.mismatch_factor / self.eps
+        radius = 2 if self.c1 else 1
         for i, u in enumerate(displacements):
             ug = lev.ghosted(u, dof=d)
-            lo, hi = assembly.target_bounds(ug, lev.corner, lev.x0, lev.xq, lev.N, d,
-                                            lev.h, lev.n)
+            lo, hi = self._bounds(ug)
             if np.any(hi < lo):
                 continue
             shape = hi - lo + 1
-            stencil = np.zeros((int(np.prod(shape)), 3**d))
+            stencil = np.zeros((int(np.prod(shape)), (2 * radius + 1)**d))
             rhs = np.zeros(int(np.prod(shape)))
-            assembly.mismatch_system(ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N,
-                                     self.va[i], self.vb[i], lo, shape, d, lev.h, lev.n,
-                                     scale, stencil, rhs)
-            lev.add_stencil(A, lo, shape, stencil)
+            if self.c1:
+                smooth.system_2d(ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, self.va[i],
+                                 self.vb[i], lo, shape, lev.h, lev.n, scale, stencil, rhs)
+            else:
+                assembly.mismatch_system(ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N,
+                                         self.va[i], self.vb[i], lo, shape, d, lev.h, lev.n,
+                                         scale, stencil, rhs)
+            lev.add_stencil(A, lo, shape, stencil, radius=radius)
             rows = lev.box_index(lo, shape).ravel().astype(PETSc.IntType)
             b.setValues(rows, rhs, addv=PETSc.InsertMode.ADD_VALUES)
         A.assemble()
