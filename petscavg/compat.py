@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import ctypes
+import os
+
 from petsc4py import PETSc
 
 VERSION = PETSc.Sys.getVersion()
@@ -23,3 +26,25 @@ def tao_step_length(tao: PETSc.TAO) -> float:
 
 def version_string() -> str:
     return ".".join(map(str, VERSION))
+
+
+def never_used(names: list[str]) -> list[str]:
+    """Those of ``names`` that PETSc never read (``PetscOptionsUsed`` of the PETSc library,
+    which petsc4py does not offer); [] when it cannot be asked.  Not collective."""
+    if not names:
+        return []
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as f:
+            paths = [p.split()[5] for p in f if len(p.split()) >= 6]
+        lib = ctypes.CDLL(next(p for p in paths if os.path.basename(p).startswith("libpetsc")))
+        used_fn = lib.PetscOptionsUsed
+        used_fn.restype = ctypes.c_int
+        used_fn.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.POINTER(ctypes.c_int)]
+    except (OSError, StopIteration, AttributeError):
+        return []
+    out = []
+    for name in names:
+        used = ctypes.c_int(1)
+        if used_fn(None, name.encode(), ctypes.byref(used)) == 0 and not used.value:
+            out.append(name)
+    return out

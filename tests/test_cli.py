@@ -407,6 +407,26 @@ def test_unheard_solver_option_warned(quiet_run):
     assert "no solver read the option -v_unheard_of" in result.stdout + result.stderr
 
 
+def test_lmvm_matrix_options_under_the_descent_prefix(tmp_path):
+    """-phi_tao_lmvm_mat_* reach the LMVM matrix (PETSc 3.18 reads those options without
+    the TAO's prefix): the history size changes the descent and is not reported unread;
+    a misspelt one is."""
+    run = ["-level", "4", "-coarse_level", "4", "-max_it", "12", "-figures", "0"]
+
+    def energies(extra, name):
+        result = run_cli([*run, *extra, "-outdir", str(tmp_path / name)])
+        assert result.returncode == 0, result.stderr[-3000:]
+        history = json.loads((tmp_path / name / "summary.json").read_text())["history"]
+        return [h["energy"] for h in history], result.stdout + result.stderr
+
+    default, _ = energies([], "default")
+    short, said = energies(["-phi_tao_lmvm_mat_lmvm_hist_size", "1"], "short")
+    assert short != default
+    assert "no solver read" not in said
+    _, said = energies(["-phi_tao_lmvm_mat_lmvm_hist_sze", "1"], "typo")
+    assert "no solver read the option -phi_tao_lmvm_mat_lmvm_hist_sze" in said
+
+
 # ---------------------------------------------------------------------------------------------
 # The output folder
 

@@ -58,15 +58,36 @@ class DescentReport:
 _TAO_REASONS = {v: k for k, v in vars(PETSc.TAO.Reason).items() if isinstance(v, int)}
 
 
+def _lmvm_matrix_options(prefix: str) -> dict:
+    """The user's ``-<prefix>tao_lmvm_mat_*`` options (e.g. the history size
+    ``-phi_tao_lmvm_mat_lmvm_hist_size``) under the unprefixed names ``-tao_lmvm_mat_*``,
+    which is where PETSc 3.18 reads the LMVM matrix's options whatever the TAO's prefix
+    (:func:`_mark_read` then marks the prefixed names PETSc read that way).  Not collective."""
+    return {name[len(prefix):]: value for name, value in PETSc.Options().getAll().items()
+            if name.startswith(prefix + "tao_lmvm_mat_")}
+
+
+def _mark_read(prefix: str, passed: dict) -> None:
+    """Mark ``-<prefix><name>`` read for every passed-on ``-<name>`` that PETSc read, so that
+    the end-of-run check still names the ones nobody read (a misspelt name, say)."""
+    unread = set(compat.never_used(list(passed)))
+    for name in passed:
+        if name not in unread:
+            PETSc.Options().getString(prefix + name)
+
+
 def configure_lmvm(tao: PETSc.TAO, prefix: str, h0: PETSc.Mat, inverse,
                    defaults: dict | None = None) -> None:
     """Set up a TAO LMVM whose initial Hessian is ``h0`` (the Riesz map), applied inverted by
     the PCPYTHON context ``inverse``; Armijo's line search by default, which backs off from
     the infinite energy of a fold (``defaults``: more default options).  Collective."""
     tao.setLMVMH0(h0)
-    with solver_defaults(prefix, {"tao_ls_type": "armijo", **(defaults or {})}):
+    passed = _lmvm_matrix_options(prefix)
+    with solver_defaults(prefix, {"tao_ls_type": "armijo", **(defaults or {})}), \
+            solver_defaults("", passed):
         tao.setFromOptions()
         tao.setUp()
+        _mark_read(prefix, passed)
     ksp = tao.getLMVMH0KSP()
     ksp.setType("preonly")
     pc = ksp.getPC()
