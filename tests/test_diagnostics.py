@@ -25,6 +25,10 @@ CENTRE = 0.5
 # the nodes near the boundary leave Omega: those nodes are outside every object)
 STRETCH = np.array([[1.08, 0.03, 0.0], [0.02, 1.05, 0.01], [0.0, -0.02, 1.06]])
 SHRINK = np.array([[0.95, 0.04, 0.0], [0.0, 0.97, 0.02], [0.01, 0.0, 0.96]])
+# a turn by 150 degrees (about z in 3D) with a slight shrink: |D u| > 1, where the plain
+# fixed-point inversion x = y - u(x) diverges (the rigid starts of -align make such turns)
+_c, _s = np.cos(np.radians(150.0)), np.sin(np.radians(150.0))
+TURN = 0.97 * np.array([[_c, -_s, 0.0], [_s, _c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def smooth_mask(x: np.ndarray) -> np.ndarray:
@@ -77,11 +81,11 @@ def _pushforward_errors(dim: int, level: int, A: np.ndarray) -> tuple[float, flo
 
 @pytest.mark.mpi
 @pytest.mark.parametrize("dim, levels", [(2, (5, 6)), (3, (4, 5))])
-@pytest.mark.parametrize("which", ["stretch", "shrink"])
+@pytest.mark.parametrize("which", ["stretch", "shrink", "turn"])
 def test_pushforward_of_an_affine_deformation(dim, levels, which):
     """chi o Phi^-1 at the nodes equals the mask at Phi^-1(x) up to the Q1 interpolation error
     (below 6 h^2, and falling like h^2), and is 0 where Phi^-1(x) lies outside Omega."""
-    A = (STRETCH if which == "stretch" else SHRINK)[:dim, :dim]
+    A = {"stretch": STRETCH, "shrink": SHRINK, "turn": TURN}[which][:dim, :dim]
     results = [_pushforward_errors(dim, level, A) for level in levels]
     for error, beyond, h in results:
         print(f"\n{dim}D {which}, h = 1/{round(1 / h)}: max error {error:.2e} = "

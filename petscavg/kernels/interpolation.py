@@ -35,29 +35,107 @@ def _interp(box, lo, shape, p, dim, h, n):
 
 
 @njit(cache=True)
-def pullback_inverse(points, ubox, fbox, lo, shape, dim, h, n, iterations):
+def _interp_grad(box, lo, shape, p, dim, h, n, grad):
+    """Q1 interpolant of the box at p (clamped to Omega) and its gradient into ``grad``
+    (0 along a direction where p lies outside Omega: the clamped field is constant there)."""
+    t = np.empty(dim, dtype=np.int64)
+    xi = np.empty(dim)
+    flat = np.empty(dim)
+    for k in range(dim):
+        flat[k] = 0.0 if (p[k] < 0.0 or p[k] > 1.0) else 1.0
+        s = min(max(p[k], 0.0), 1.0) / h
+        c = min(int(s), n - 2)
+        t[k] = c
+        xi[k] = s - c
+        grad[k] = 0.0
+    value = 0.0
+    for a in range(2**dim):
+        idx = 0
+        stride = 1
+        for k in range(dim):
+            idx += (t[k] + ((a >> k) & 1) - lo[k]) * stride
+            stride *= shape[k]
+        f = box[idx]
+        w = 1.0
+        for k in range(dim):
+            w *= xi[k] if (a >> k) & 1 else 1.0 - xi[k]
+        value += w * f
+        for j in range(dim):
+            dw = 1.0 / h
+            for k in range(dim):
+                if k == j:
+                    dw *= 1.0 if (a >> k) & 1 else -1.0
+                else:
+                    dw *= xi[k] if (a >> k) & 1 else 1.0 - xi[k]
+            grad[j] += dw * f * flat[j]
+    return value
+
+
+@njit(cache=True)
+def _solve_small(F, r, dim, out):
+    """out = F^-1 r for a 2x2 or 3x3 F (Cramer); False if F is singular."""
+    if dim == 2:
+        det = F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]
+        if det == 0.0:
+            return False
+        out[0] = (F[1, 1] * r[0] - F[0, 1] * r[1]) / det
+        out[1] = (F[0, 0] * r[1] - F[1, 0] * r[0]) / det
+        return True
+    det = (F[0, 0] * (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1])
+           - F[0, 1] * (F[1, 0] * F[2, 2] - F[1, 2] * F[2, 0])
+           + F[0, 2] * (F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]))
+    if det == 0.0:
+        return False
+    for c in range(3):
+        M = F.copy()
+        for i in range(3):
+            M[i, c] = r[i]
+        out[c] = (M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1])
+                  - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
+                  + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0])) / det
+    return True
+
+
+@njit(cache=True)
+def pullback_inverse(points, ubox, fbox, lo, shape, dim, h, n, iterations, A_inv, b):
     """f(Phi^-1(y)) at points y (m, d), with Phi(x) = x + u(x).
 
-    Phi^-1(y) is the fixed point of x = y - u(x) (a contraction where |D u| < 1).  ubox holds
-    the d displacement components (d, box size), fbox the field f.  Points whose preimage
-    leaves Omega or does not converge get 0 (outside every object).
+    Phi^-1(y) solves x + u(x) = y: Newton's method with the Q1 Jacobian I + D u, started
+    at the preimage under the affine map A x + b that fits Phi best (``A_inv`` = A^-1, so
+    that a large rotation needs no contraction: the plain fixed point x = y - u(x) diverges
+    where |D u| >= 1, e.g. for any turn beyond 60 degrees).  ubox holds the d displacement
+    components (d, box size), fbox the field f.  Points whose preimage leaves Omega or whose
+    iteration does not converge get 0 (outside every object).
     """
     m = points.shape[0]
     out = np.zeros(m)
     x = np.empty(dim)
+    r = np.empty(dim)
+    dx = np.empty(dim)
+    g = np.empty(dim)
+    F = np.empty((dim, dim))
     for j in range(m):
         for k in range(dim):
-            x[k] = points[j, k]
+            acc = 0.0
+            for l in range(dim):
+                acc += A_inv[k, l] * (points[j, l] - b[l])
+            x[k] = acc
         ok = False
         for _ in range(iterations):
-            moved = 0.0
+            size = 0.0
             for k in range(dim):
-                new = points[j, k] - _interp(ubox[k], lo, shape, x, dim, h, n)
-                moved = max(moved, abs(new - x[k]))
-                x[k] = new
-            if moved < 1e-9:
+                uk = _interp_grad(ubox[k], lo, shape, x, dim, h, n, g)
+                r[k] = x[k] + uk - points[j, k]
+                size = max(size, abs(r[k]))
+                for l in range(dim):
+                    F[k, l] = g[l] + (1.0 if k == l else 0.0)
+            if size < 1e-10:
                 ok = True
                 break
+            if not _solve_small(F, r, dim, dx):
+                break
+            for k in range(dim):
+                x[k] -= dx[k]
         inside = True
         for k in range(dim):
             if x[k] < 0.0 or x[k] > 1.0:
