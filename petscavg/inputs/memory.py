@@ -18,7 +18,7 @@ with 4 shapes and on 2 ranks.  Measured (MiB): 2D level 7 296, level 8 482 (396 
 level 9 1193, level 7 with 4 shapes 333; 3D level 4 269, level 5 475 (388 on 2 ranks),
 level 6 2032, level 5 with 4 shapes 595.  B, a, b and r were fitted to these and rounded up,
 so that the estimate lies 5-20 % above what was measured.  The pictures and surfaces that
-rank 0 draws afterwards and large source images are not counted.
+the ranks draw afterwards and large source images are not counted.
 
 Not collective: pure Python (plus ``/proc`` and the cgroup files for what is available).
 """
