@@ -84,3 +84,42 @@ def test_phase_field_gradient(dim):
     ts = np.array([1e-1, 5e-2, 2.5e-2, 1.25e-2])
     orders, rem = convergence_order(energy, 2.0 * r.dot(dV), ts)
     assert np.all(np.abs(orders - 2.0) < 0.05), (orders, rem)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_corner_rule_against_a_plain_reference(dim):
+    """kernels.fem.corner_volume (edge differences, unrolled) equals the corner rule written
+    with numpy from the basis gradients at the corners; its gradient passes a Taylor test."""
+    from petscavg.kernels.fem import corner_volume
+    from petscavg.kernels.quadrature import corners, q1_basis
+
+    n = 9
+    h = 1.0 / (n - 1)
+    cs = corners(dim)
+    cells = np.indices((n - 1,) * dim).reshape(dim, -1).T
+    stride = np.cumprod(np.r_[1, [n] * (dim - 1)])
+    corner = np.ascontiguousarray(((cells[:, None, :] + cs[None]) * stride).sum(2),
+                                  dtype=np.int64)
+    rng = np.random.default_rng(4)
+    u = rng.normal(scale=0.15 * h, size=(n**dim, dim))
+    omega = rng.uniform(0.5, 1.0, size=n**dim)
+    r, s, weight = 2.0, 3.0, 0.3
+    _, dnc = q1_basis(cs.astype(float))  # (corner a, basis c, k) on the unit cell
+    F = np.eye(dim) + np.einsum("eci,ack->eaik", u[corner], dnc / h)
+    det = np.linalg.det(F)
+    gamma = det ** (-s) + s / r * det**r - (r + s) / r
+    reference = float(np.sum(weight * omega[corner] * gamma))
+    grad = np.zeros((n**dim, dim))
+    value, best = corner_volume(u, corner, h, omega, weight, r, s, True, grad)
+    assert value == pytest.approx(reference, rel=1e-13)
+    assert best == pytest.approx(det.min(), rel=1e-13)
+
+    du = rng.normal(size=u.shape)
+
+    def energy(t):
+        dummy = np.zeros((1, dim))
+        return corner_volume(u + t * du, corner, h, omega, weight, r, s, False, dummy)[0]
+
+    ts = np.array([1e-3, 5e-4, 2.5e-4, 1.25e-4]) * h
+    orders, rem = convergence_order(energy, float(np.sum(grad * du)), ts)
+    assert np.all(orders > 1.8), (orders, rem)

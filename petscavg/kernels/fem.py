@@ -197,25 +197,55 @@ def corner_volume(u, corner, h, omega, weight, r, s, want, grad):
     """
     if u.shape[1] == 2:
         return _corner_volume_2d(u, corner, h, omega, weight, r, s, want, grad)
-    ncell, nc = corner.shape
-    d = u.shape[1]
+    return _corner_volume_3d(u, corner, h, omega, weight, r, s, want, grad)
+
+
+@njit(**_OPTS)
+def _corner_volume_3d(u, corner, h, omega, weight, r, s, want, grad):
+    """corner_volume in 3D: the 12 edge differences of a cell once, then per corner a
+    (bits x, y, z) its three edges: x-edge a >> 1, y-edge (a & 1) | ((a >> 2) << 1), z-edge
+    a & 3 (edges numbered by the bits of their lower corner other than their own)."""
+    ncell = corner.shape[0]
     inv_h = 1.0 / h
     total = 0.0
     best = np.inf
-    F = np.empty((d, d))
-    C = np.empty((d, d))
+    E = np.empty((3, 4, 3))  # E[k, edge, i]: d u_i / d x_k along edge of direction k
+    lo_of = np.empty((3, 4), dtype=np.int64)  # lower and upper corner of each edge
+    hi_of = np.empty((3, 4), dtype=np.int64)
+    for k in range(3):
+        m = 0
+        for a in range(8):
+            if not (a >> k) & 1:
+                lo_of[k, m] = a
+                hi_of[k, m] = a | (1 << k)
+                m += 1
+    F = np.empty((3, 3))
+    C = np.empty((3, 3))
     for e in range(ncell):
-        for a in range(nc):
-            for k in range(d):
-                hi = corner[e, a | (1 << k)]
-                lo = corner[e, a & ~(1 << k)]
-                for i in range(d):
-                    F[i, k] = (u[hi, i] - u[lo, i]) * inv_h + (1.0 if i == k else 0.0)
-            for i in range(3):  # 3D (2D is _corner_volume_2d)
-                i1, i2 = (i + 1) % 3, (i + 2) % 3
-                for j in range(3):
-                    j1, j2 = (j + 1) % 3, (j + 2) % 3
-                    C[i, j] = F[i1, j1] * F[i2, j2] - F[i1, j2] * F[i2, j1]
+        for k in range(3):
+            for m in range(4):
+                nlo = corner[e, lo_of[k, m]]
+                nhi = corner[e, hi_of[k, m]]
+                for i in range(3):
+                    E[k, m, i] = (u[nhi, i] - u[nlo, i]) * inv_h
+        for a in range(8):
+            ex = a >> 1
+            ey = (a & 1) | ((a >> 2) << 1)
+            ez = a & 3
+            for i in range(3):
+                F[i, 0] = E[0, ex, i]
+                F[i, 1] = E[1, ey, i]
+                F[i, 2] = E[2, ez, i]
+                F[i, i] += 1.0
+            C[0, 0] = F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1]
+            C[0, 1] = F[1, 2] * F[2, 0] - F[1, 0] * F[2, 2]
+            C[0, 2] = F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]
+            C[1, 0] = F[2, 1] * F[0, 2] - F[2, 2] * F[0, 1]
+            C[1, 1] = F[2, 2] * F[0, 0] - F[2, 0] * F[0, 2]
+            C[1, 2] = F[2, 0] * F[0, 1] - F[2, 1] * F[0, 0]
+            C[2, 0] = F[0, 1] * F[1, 2] - F[0, 2] * F[1, 1]
+            C[2, 1] = F[0, 2] * F[1, 0] - F[0, 0] * F[1, 2]
+            C[2, 2] = F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]
             det = F[0, 0] * C[0, 0] + F[0, 1] * C[0, 1] + F[0, 2] * C[0, 2]
             if det < best:
                 best = det
@@ -227,11 +257,12 @@ def corner_volume(u, corner, h, omega, weight, r, s, want, grad):
             total += wa * value
             if want:
                 dg = wa * slope * inv_h
-                for k in range(d):
-                    hi = corner[e, a | (1 << k)]
-                    lo = corner[e, a & ~(1 << k)]
-                    for i in range(d):
+                edges = (ex, ey, ez)
+                for k in range(3):
+                    nlo = corner[e, lo_of[k, edges[k]]]
+                    nhi = corner[e, hi_of[k, edges[k]]]
+                    for i in range(3):
                         gk = dg * C[i, k]
-                        grad[hi, i] += gk
-                        grad[lo, i] -= gk
+                        grad[nhi, i] += gk
+                        grad[nlo, i] -= gk
     return total, best
