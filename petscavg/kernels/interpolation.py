@@ -11,30 +11,6 @@ from numba import njit
 
 
 @njit(cache=True)
-def _interp(box, lo, shape, p, dim, h, n):
-    """Q1 interpolant of the box at point p (clamped to Omega)."""
-    value = 0.0
-    t = np.empty(dim, dtype=np.int64)
-    xi = np.empty(dim)
-    for k in range(dim):
-        s = min(max(p[k], 0.0), 1.0) / h
-        c = min(int(s), n - 2)
-        t[k] = c
-        xi[k] = s - c
-    for a in range(2**dim):
-        w = 1.0
-        idx = 0
-        stride = 1
-        for k in range(dim):
-            bit = (a >> k) & 1
-            w *= xi[k] if bit else 1.0 - xi[k]
-            idx += (t[k] + bit - lo[k]) * stride
-            stride *= shape[k]
-        value += w * box[idx]
-    return value
-
-
-@njit(cache=True)
 def _interp_grad(box, lo, shape, p, dim, h, n, grad):
     """Q1 interpolant of the box at p (clamped to Omega) and its gradient into ``grad``
     (0 along a direction where p lies outside Omega: the clamped field is constant there)."""
@@ -73,7 +49,7 @@ def _interp_grad(box, lo, shape, p, dim, h, n, grad):
 
 @njit(cache=True)
 def _solve_small(F, r, dim, out):
-    """out = F^-1 r for a 2x2 or 3x3 F (Cramer); False if F is singular."""
+    """out = F^-1 r = cof(F)^T r / det F for a 2x2 or 3x3 F; False if F is singular."""
     if dim == 2:
         det = F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]
         if det == 0.0:
@@ -81,18 +57,21 @@ def _solve_small(F, r, dim, out):
         out[0] = (F[1, 1] * r[0] - F[0, 1] * r[1]) / det
         out[1] = (F[0, 0] * r[1] - F[1, 0] * r[0]) / det
         return True
-    det = (F[0, 0] * (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1])
-           - F[0, 1] * (F[1, 0] * F[2, 2] - F[1, 2] * F[2, 0])
-           + F[0, 2] * (F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]))
+    det = 0.0
+    for c in range(3):  # out[c] = sum_i cof(F)[i, c] r[i] / det
+        c1, c2 = (c + 1) % 3, (c + 2) % 3
+        acc = 0.0
+        for i in range(3):
+            i1, i2 = (i + 1) % 3, (i + 2) % 3
+            cof = F[i1, c1] * F[i2, c2] - F[i1, c2] * F[i2, c1]
+            acc += cof * r[i]
+            if c == 0:
+                det += F[i, 0] * cof
+        out[c] = acc
     if det == 0.0:
         return False
     for c in range(3):
-        M = F.copy()
-        for i in range(3):
-            M[i, c] = r[i]
-        out[c] = (M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1])
-                  - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
-                  + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0])) / det
+        out[c] /= det
     return True
 
 
@@ -141,5 +120,5 @@ def pullback_inverse(points, ubox, fbox, lo, shape, dim, h, n, iterations, A_inv
             if x[k] < 0.0 or x[k] > 1.0:
                 inside = False
         if ok and inside:
-            out[j] = _interp(fbox, lo, shape, x, dim, h, n)
+            out[j] = _interp_grad(fbox, lo, shape, x, dim, h, n, g)
     return out

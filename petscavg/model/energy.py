@@ -130,9 +130,14 @@ class LevelProblem:
         lambda_i c omega_i (c the stretch modulus) and the Gauss-Newton term of the mismatch,
         2 gamma / (n eps) (va + vb) |grad v_i|^2 (grad v o Phi_i is close to grad v_i where
         the shapes match)."""
-        stiff = self.weights[i] * self.stretch_modulus() * self.omega[i]
-        mass = (2.0 * self.mismatch_factor / self.eps) * (self.va[i] + self.vb[i]) * self.edge2[i]
-        return mass, stiff
+        w, stiff = self._hessian_weights(i)
+        return w * self.edge2[i], stiff
+
+    def _hessian_weights(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """The Gauss-Newton weight 2 gamma / (n eps) (va + vb) of the mismatch and the elastic
+        stiffness lambda_i c omega_i, at the Gauss points."""
+        w = (2.0 * self.mismatch_factor / self.eps) * (self.va[i] + self.vb[i])
+        return w, self.weights[i] * self.stretch_modulus() * self.omega[i]
 
     def hessian_tensor_model(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The model of :meth:`hessian_model` with the Gauss-Newton term of the mismatch as
@@ -143,8 +148,7 @@ class LevelProblem:
         lev = self.level
         vg = lev.ghosted(self._input_fields[i])
         g = np.einsum("ec,qck->eqk", vg[lev.corner], lev.dN)
-        w = (2.0 * self.mismatch_factor / self.eps) * (self.va[i] + self.vb[i])
-        stiff = self.weights[i] * self.stretch_modulus() * self.omega[i]
+        w, stiff = self._hessian_weights(i)
         return w, g, stiff
 
     @property

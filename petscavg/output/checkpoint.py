@@ -28,6 +28,7 @@ import numpy as np
 from petsc4py import PETSc
 
 from .atomic import write_text
+from .fields import LevelWriter
 
 CHECKPOINT = "checkpoint.json"
 # parameters that do not change the fields (where and how the results are shown)
@@ -67,27 +68,19 @@ def level_path(outdir: str, level: int) -> str:
     return os.path.join(outdir, f"average_level{level}.h5")
 
 
-MID_FIELDS = "checkpoint_fields.h5"
+def mid_path(outdir: str) -> str:
+    """The fields of the newest checkpoint within a level."""
+    return os.path.join(outdir, "checkpoint_fields.h5")
 
 
 def write_fields(path: str, level, V: PETSc.Vec, us: list) -> None:
     """V and the displacements (float64, each rank its owned block) into ``path``, written
-    as ``path``.tmp and renamed once complete.  Collective."""
-    comm = level.comm.tompi4py()
-    tmp = path + ".tmp"
-    n, d = level.n, level.dim
-    slab = tuple(slice(s, e) for s, e in reversed(level.ranges))
-    shape = tuple(e - s for s, e in reversed(level.ranges))
-    with h5py.File(tmp, "w", driver="mpio", comm=comm) as f:
-        f.create_dataset("V", (n,) * d, dtype="f8")[slab] = V.getArray(readonly=True).reshape(
-            shape)
-        for i, u in enumerate(us):
-            dset = f.create_dataset(f"displacement_{i}", (n,) * d + (d,), dtype="f8")
-            dset[slab] = u.getArray(readonly=True).reshape(shape + (d,))
-    comm.Barrier()
-    if comm.rank == 0:
-        os.replace(tmp, path)
-    comm.Barrier()
+    under a partial name and renamed once complete.  Collective."""
+    writer = LevelWriter(level, path[:-len(".h5")], {})
+    writer.node_field("V", V)
+    for i, u in enumerate(us):
+        writer.node_field(f"displacement_{i}", u, dof=level.dim)
+    writer.close(xdmf=False)
 
 
 def load_fields(path: str, level, n_shapes: int) -> tuple[PETSc.Vec, list]:

@@ -74,13 +74,14 @@ class LevelWriter:
             dset[slab] = values.reshape(tuple(reversed(lev.cell_shape)))
         self.cell_fields.append(name)
 
-    def close(self) -> None:
-        """Close, rename to the final name and write the XDMF (rank 0)."""
+    def close(self, xdmf: bool = True) -> None:
+        """Close, rename to the final name and (``xdmf``) write the XDMF (rank 0)."""
         self.file.close()
         self.comm.Barrier()
         if self.comm.rank == 0:
             os.replace(self.tmp_path, self.h5_path)
-            write_text(self.stem + ".xdmf", self.xdmf())
+            if xdmf:
+                write_text(self.stem + ".xdmf", self.xdmf())
         self.comm.Barrier()
 
     def xdmf(self) -> str:
@@ -215,7 +216,7 @@ def write_summary(path: str, summary: dict, comm) -> None:
 # The output folder: created and checked before a run, never holding another run's files
 
 # every file a run writes in its output folder (this module, post/), as patterns of names
-RUN_FILES = re.compile(r"""^(?:summary\.json|checkpoint\.json|checkpoint_fields\.h5(?:\.tmp)?
+RUN_FILES = re.compile(r"""^(?:summary\.json|checkpoint\.json|checkpoint_fields\.h5
     |petscavg\.log|monitor\.xdmf
     |average(?:_level\d+)?\.(?:h5|xdmf)
     |(?:inputs|deformations)(?:_\d+)?\.png|(?:average|energy|surfaces)\.png|surfaces\.json

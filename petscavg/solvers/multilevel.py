@@ -114,6 +114,13 @@ def _time_left(norms: list, gtol: float, seconds: list, left: int, window: int =
     return f"  ~{need * sum(seconds[-window:]) / window:.0f} s left"
 
 
+def _saved(level: int | None, mid: dict | None = None) -> str:
+    """What a checkpoint holds, for the interrupt line."""
+    if mid is not None:
+        return f"level {mid['level']} up to alternation {mid['iteration']}"
+    return f"levels up to {level}"
+
+
 def _rms(vec: PETSc.Vec, nodes: int) -> float:
     """Root mean square over nodes: a discrete L2(Omega) norm, independent of resolution."""
     return vec.norm() / math.sqrt(nodes)
@@ -154,12 +161,11 @@ class Averager:
             numbers = [lv.level for lv in levels]
             if mid is not None:  # within a level: its fields at the checkpoint's alternation
                 first = numbers.index(mid["level"])
-                V_prev, u_prev = checkpoint.load_fields(
-                    os.path.join(prm.outdir, checkpoint.MID_FIELDS), levels[first],
-                    len(self.shapes))
+                V_prev, u_prev = checkpoint.load_fields(checkpoint.mid_path(prm.outdir),
+                                                        levels[first], len(self.shapes))
                 log.info(f"restart: level {mid['level']} from alternation {mid['iteration']}"
                          f" (the checkpoint in {prm.outdir})")
-                self.saved = f"level {mid['level']} up to alternation {mid['iteration']}"
+                self.saved = _saved(None, mid)
             else:
                 done = self.resume["level"]
                 first = numbers.index(done) + 1
@@ -171,14 +177,13 @@ class Averager:
                     V_prev, u_prev = self._prolongate(levels[first - 1], levels[first], V, us)
                 log.info(f"restart: levels {levels[0].level}..{done} from the checkpoint in "
                          f"{prm.outdir}")
-                self.saved = f"levels up to {done}"
-        self._write = write
+                self.saved = _saved(done)
         try:
             for k, level in enumerate(levels):
                 if k < first:
                     continue
                 V, us, inputs, masks, summary = self._run_level(
-                    level, V_prev, u_prev, mid if k == first else None)
+                    level, V_prev, u_prev, mid if k == first else None, write)
                 self.levels_done.append(summary)
                 finest = k == len(levels) - 1
                 if write:
@@ -217,9 +222,8 @@ class Averager:
         if mid is not None:
             state["mid"] = mid
         checkpoint.write(self.params.outdir, state, self.comm.tompi4py())
-        self.saved = (f"level {mid['level']} up to alternation {mid['iteration']}"
-                      if mid is not None else f"levels up to {state['level']}")
-        stale = os.path.join(self.params.outdir, checkpoint.MID_FIELDS)
+        self.saved = _saved(state["level"], mid)
+        stale = checkpoint.mid_path(self.params.outdir)
         if mid is None and self.comm.rank == 0 and os.path.exists(stale):
             os.remove(stale)  # the level's own file supersedes it
 
@@ -252,7 +256,7 @@ class Averager:
         return Vf, ufs
 
     def _run_level(self, level: Level, V: PETSc.Vec | None, us: list,
-                   mid: dict | None = None):
+                   mid: dict | None = None, write: bool = False):
         prm = self.params
         t_level = time.perf_counter()
         eps = prm.eps_factor * level.h
@@ -371,9 +375,8 @@ class Averager:
                 if every and it % every == 0 and it < prm.max_it:
                     # the histories restart here in every run: the checkpoint is the state
                     descent.restart_histories()
-                    if self._write:
-                        checkpoint.write_fields(
-                            os.path.join(prm.outdir, checkpoint.MID_FIELDS), level, V, us)
+                    if write:
+                        checkpoint.write_fields(checkpoint.mid_path(prm.outdir), level, V, us)
                         self._checkpoint({
                             "level": level.level, "iteration": it, "quiet": quiet,
                             "previous": previous, "norms": norms, "v_iterations": v_total,
