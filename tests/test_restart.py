@@ -4,6 +4,7 @@ SIGTERM, and the exact restart."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import subprocess
@@ -39,10 +40,27 @@ def _newest_checkpoint(out):
         return None
 
 
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat", encoding="utf-8") as f:
+                    stat = f.read()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(entry))
+    return out
+
+
 def _interrupt(out, ranks: int, ready, extra=()):
     """Start a run and SIGTERM it once ``ready(checkpoint)`` holds for its newest checkpoint
     (the file, not the launcher's late forwarded lines, tells where the run is); its
-    return code and stderr."""
+    return code and stderr.  The signal goes to the ranks themselves, as a batch system
+    sends it to every task: mpirun forwards a signal of its own to the ranks about a second
+    late (measured: 39 alternations of the 65^2 level), long enough to finish the level."""
     cmd, env = cli_command([*RUN, *extra, "-outdir", str(out)], ranks)
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             env=env)
@@ -50,7 +68,8 @@ def _interrupt(out, ranks: int, ready, extra=()):
     while proc.poll() is None and time.monotonic() < deadline:
         state = _newest_checkpoint(out)
         if state is not None and ready(state):
-            proc.send_signal(signal.SIGTERM)
+            for pid in _children(proc.pid) or [proc.pid]:  # the ranks, or the one process
+                os.kill(pid, signal.SIGTERM)
             break
         time.sleep(0.02)
     _, err = proc.communicate(timeout=300)
