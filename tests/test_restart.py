@@ -68,7 +68,8 @@ def _interrupt(out, ranks: int, ready, extra=()):
     while proc.poll() is None and time.monotonic() < deadline:
         state = _newest_checkpoint(out)
         if state is not None and ready(state):
-            for pid in _children(proc.pid) or [proc.pid]:  # the ranks, or the one process
+            # mpirun's children are the ranks; a singleton's child is Open MPI's daemon
+            for pid in _children(proc.pid) if ranks > 1 else [proc.pid]:
                 os.kill(pid, signal.SIGTERM)
             break
         time.sleep(0.02)
