@@ -219,8 +219,8 @@ class Parameters:
             raise UserError(f"-descent {self.descent}: expected reduced, lmvm or sd")
         if self.average_boundary not in ("one", "natural"):
             raise UserError(f"-average_boundary {self.average_boundary}: expected one or natural")
-        if self.h0 not in ("metric", "elastic", "anisotropic"):
-            raise UserError(f"-h0 {self.h0}: expected metric, elastic or anisotropic")
+        if self.h0 not in ("metric", "elastic", "anisotropic", "tangent"):
+            raise UserError(f"-h0 {self.h0}: expected metric, elastic, anisotropic or tangent")
         if not self.h0_scale > 0:
             raise UserError(f"-h0_scale {self.h0_scale}: must be positive")
         if self.stop not in ("gradient", "change"):

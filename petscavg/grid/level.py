@@ -147,15 +147,9 @@ class Level:
     # -----------------------------------------------------------------------------------------
     # assembly of 3^d-stencil contributions
 
-    def add_stencil(self, mat: PETSc.Mat, lo: np.ndarray, shape: np.ndarray,
-                    stencil: np.ndarray, dof: int = 1, block: tuple | None = None) -> None:
-        """Add stencil contributions of the box [lo, lo + shape) into ``mat`` (ADD_VALUES).
-
-        stencil[row, o] couples box node ``row`` with its neighbour at offset o.  With dof > 1
-        the same scalar coupling is added to every component (block-diagonal operator), or
-        with ``block`` = (k, l) only to component k of the rows and l of the columns.
-        Not collective (assembly is left to the caller).
-        """
+    def _stencil_columns(self, lo: np.ndarray, shape: np.ndarray) -> tuple:
+        """Global indices of the box [lo, lo + shape) (rows, flat) and of each row's 3^d
+        neighbours (rows, 3^d), -1 outside the grid."""
         lo = np.asarray(lo, dtype=np.int64)
         shape = np.asarray(shape, dtype=np.int64)
         d = self.dim
@@ -167,6 +161,18 @@ class Level:
         for o, off in enumerate(offs):
             sl = tuple(slice(1 + off[k], 1 + off[k] + shape[k]) for k in reversed(range(d)))
             cols[:, o] = ext[sl].ravel()
+        return rows, cols
+
+    def add_stencil(self, mat: PETSc.Mat, lo: np.ndarray, shape: np.ndarray,
+                    stencil: np.ndarray, dof: int = 1, block: tuple | None = None) -> None:
+        """Add stencil contributions of the box [lo, lo + shape) into ``mat`` (ADD_VALUES).
+
+        stencil[row, o] couples box node ``row`` with its neighbour at offset o.  With dof > 1
+        the same scalar coupling is added to every component (block-diagonal operator), or
+        with ``block`` = (k, l) only to component k of the rows and l of the columns.
+        Not collective (assembly is left to the caller).
+        """
+        rows, cols = self._stencil_columns(lo, shape)
         m, ns = cols.shape
         indptr = np.arange(0, m * ns + 1, ns, dtype=PETSc.IntType)
         vals = np.ascontiguousarray(stencil, dtype=float).ravel()
@@ -175,6 +181,22 @@ class Level:
             cc = np.where(cols >= 0, cols * dof + c, -1)
             mat.setValuesIJV(indptr, cc.ravel().astype(PETSc.IntType), vals,
                              addv=PETSc.InsertMode.ADD_VALUES, rowmap=r.astype(PETSc.IntType))
+
+    def add_coupled_stencil(self, mat: PETSc.Mat, lo: np.ndarray, shape: np.ndarray,
+                            stencil: np.ndarray) -> None:
+        """Add a coupled stencil (box nodes, 3^d, d, d) into the dof-d ``mat``:
+        stencil[row, o, k, l] couples component k of box node ``row`` with component l of
+        its neighbour at offset o.  Not collective (assembly is left to the caller)."""
+        d = self.dim
+        rows, cols = self._stencil_columns(lo, shape)
+        m, ns = cols.shape
+        r = (rows[:, None] * d + np.arange(d)).ravel()
+        cc = np.where(cols[:, :, None] >= 0, cols[:, :, None] * d + np.arange(d), -1)
+        cc = np.broadcast_to(cc[:, None], (m, d, ns, d))  # row (node, k): columns (o, l)
+        vals = np.ascontiguousarray(np.asarray(stencil, dtype=float).transpose(0, 2, 1, 3))
+        indptr = np.arange(0, m * d * ns * d + 1, ns * d, dtype=PETSc.IntType)
+        mat.setValuesIJV(indptr, cc.ravel().astype(PETSc.IntType), vals.ravel(),
+                         addv=PETSc.InsertMode.ADD_VALUES, rowmap=r.astype(PETSc.IntType))
 
     def add_weighted(self, mat: PETSc.Mat, mass_weight, stiff_weight, dof: int = 1,
                      block: tuple | None = None) -> None:

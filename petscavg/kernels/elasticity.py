@@ -413,3 +413,72 @@ def stress(F: np.ndarray, params) -> np.ndarray:
     flat = np.ascontiguousarray(F.reshape(-1, F.shape[-2], F.shape[-1]))
     _, P = _density_many(flat, *map(float, params), True)
     return P.reshape(F.shape)
+
+
+def _invariant_slopes(x: np.ndarray, weight: float, half: float) -> tuple:
+    """The first and second derivatives of weight |x|^half (x^half for integer half), clipped
+    at zero from below: the convex parts of the invariant terms of W."""
+    if weight == 0.0:
+        return np.zeros_like(x), np.zeros_like(x)
+    if float(half).is_integer():
+        first = weight * half * x ** (half - 1) if half >= 1 else np.zeros_like(x)
+        second = weight * half * (half - 1) * x ** (half - 2) if half >= 2 else np.zeros_like(x)
+    else:
+        ax = np.maximum(np.abs(x), 1e-12)
+        first = weight * half * ax ** (half - 1) * np.sign(x)
+        second = weight * half * (half - 1) * ax ** (half - 2)
+    return np.maximum(first, 0.0), np.maximum(second, 0.0)
+
+
+def cofactor(F: np.ndarray) -> np.ndarray:
+    """cof F = d det F / dF for matrices F (..., d, d), d = 2 or 3."""
+    if F.shape[-1] == 2:
+        return np.stack([np.stack([F[..., 1, 1], -F[..., 1, 0]], -1),
+                         np.stack([-F[..., 0, 1], F[..., 0, 0]], -1)], -2)
+    rows = [F[..., k, :] for k in range(3)]
+    return np.stack([np.cross(rows[1], rows[2]), np.cross(rows[2], rows[0]),
+                     np.cross(rows[0], rows[1])], -2)
+
+
+def tangent_model(F: np.ndarray, params) -> np.ndarray:
+    """A positive semidefinite model of the Hessian of W at each matrix of F (..., d, d):
+    C (..., d^2, d^2) with C[k d + i, l d + j] ~ d^2 W / dF_ki dF_lj (params as in
+    ``density``).  Of each term of W only the parts of known sign are kept:
+
+        length   f(I1), f = a1 (I1 - d)^(p/2):   2 f'_+ Id + 4 f''_+ F (x) F
+        area     g(I2), g = a2 (I2 - d)^(q/2):   g''_+ dI2 (x) dI2 + 2 g'_+ I1 Id  (3D;
+                 in 2D |cof F| = |F| and the term is the length term's with a2, q)
+        volume   a3 Gamma(det):                  a3 Gamma''(det) cof F (x) cof F
+
+    (x_+ = max(x, 0)).  Left out are the parts whose sign changes: f' and g' where negative
+    (compressed fibres), g' times the rest of d^2 I2, and a3 Gamma'(det) d^2 det (whose
+    eigenvalues are +-|Gamma'|).  Where det <= 0 Gamma'' is taken at det = 1e-3: a
+    preconditioner, not an energy.  C is exact where the dropped parts vanish, e.g. for
+    pure dilations of the defaults' length term with the volume term at det = 1.
+    """
+    F = np.asarray(F, dtype=float)
+    a1, a2, a3, p, q, r, s = map(float, params)
+    d = F.shape[-1]
+    lead = F.shape[:-2]
+    flat = F.reshape(lead + (d * d,))
+    eye = np.eye(d * d)
+    i1 = np.einsum("...k,...k->...", flat, flat)
+    f1, f2 = _invariant_slopes(i1 - d, a1, 0.5 * p)
+    if d == 2 and a2 != 0.0:
+        g1, g2 = _invariant_slopes(i1 - d, a2, 0.5 * q)
+        f1, f2 = f1 + g1, f2 + g2
+    C = 2.0 * f1[..., None, None] * eye + 4.0 * f2[..., None, None] * (
+        flat[..., :, None] * flat[..., None, :])
+    cof = cofactor(F).reshape(lead + (d * d,))
+    if d == 3 and a2 != 0.0:
+        i2 = np.einsum("...k,...k->...", cof, cof)
+        g1, g2 = _invariant_slopes(i2 - d, a2, 0.5 * q)
+        dI2 = 2.0 * (i1[..., None, None] * F - F @ np.swapaxes(F, -1, -2) @ F)
+        dI2 = dI2.reshape(lead + (d * d,))
+        C += g2[..., None, None] * (dI2[..., :, None] * dI2[..., None, :])
+        C += 2.0 * (g1 * i1)[..., None, None] * eye
+    det = np.einsum("...k,...k->...", flat[..., :d], cof[..., :d])
+    det = np.where(det > 1e-3, det, 1e-3)
+    gamma2 = a3 * (s * (s + 1.0) * det ** (-s - 2.0) + s * (r - 1.0) * det ** (r - 2.0))
+    C += gamma2[..., None, None] * (cof[..., :, None] * cof[..., None, :])
+    return C

@@ -93,6 +93,44 @@ def weighted_stencil(mass_weight: np.ndarray, stiff_weight: np.ndarray, wq: np.n
     return stencil
 
 
+def tensor_stencil(tensor: np.ndarray, wq: np.ndarray, dN: np.ndarray, cell_index: np.ndarray,
+                   lo: np.ndarray, shape: np.ndarray) -> np.ndarray:
+    """Stencil (prod(shape), 3^d) of the stiffness L[S] with a tensor S (ncell, nq, d, d) at
+    the Gauss points, sum_e sum_q w_q grad phi_a^T S grad phi_b, over the owned cells (the
+    arguments as for :func:`weighted_stencil`)."""
+    ncell, dim = cell_index.shape
+    shape = np.asarray(shape, dtype=np.int64)
+    stride = np.cumprod(np.r_[1, shape[:-1]]).astype(np.int64)
+    cs = corners(dim)
+    cell_row = ((np.asarray(cell_index, dtype=np.int64) - lo) * stride).sum(axis=1)
+    corner_row = (cs * stride).sum(axis=1)
+    offset = ((cs[None, :, :] - cs[:, None, :] + 1) * 3 ** np.arange(dim)).sum(axis=2)
+    nq, nc = dN.shape[0], dN.shape[1]
+    wgg = np.einsum("q,qai,qbj->qabij", wq, dN, dN).reshape(nq, nc, nc, dim * dim)
+    stencil = np.zeros((int(np.prod(shape)), 3**dim))
+    _tensor_stencil(np.ascontiguousarray(tensor, dtype=float).reshape(ncell, nq, dim * dim),
+                    np.ascontiguousarray(wgg), np.ascontiguousarray(cell_row),
+                    np.ascontiguousarray(corner_row), np.ascontiguousarray(offset), stencil)
+    return stencil
+
+
+@njit(**_OPTS)
+def _tensor_stencil(tensor, wgg, cell_row, corner_row, offset, stencil):
+    """Add sum_q sum_ij S_eqij wgg_qabij of every owned cell e into the stencil."""
+    ncell, nq, dd = tensor.shape
+    nc = corner_row.shape[0]
+    for e in range(ncell):
+        base = cell_row[e]
+        for a in range(nc):
+            row = base + corner_row[a]
+            for b in range(nc):
+                acc = 0.0
+                for q in range(nq):
+                    for m in range(dd):
+                        acc += tensor[e, q, m] * wgg[q, a, b, m]
+                stencil[row, offset[a, b]] += acc
+
+
 @njit(**_OPTS)
 def cell_values(field, corner, N):
     """Q1 interpolation of a ghosted nodal scalar field at every Gauss point: (ncell, nq)."""

@@ -27,6 +27,8 @@ from .composition import BoxGather
 from ..grid.level import Level
 from ..kernels import assembly
 from ..kernels.elasticity import density
+from ..kernels.interpolation import gradients_at
+from ..kernels.tangent import coupled_stencil
 from ..kernels.fem import cell_values, corner_volume, gradient_norm2
 
 
@@ -89,6 +91,7 @@ class LevelProblem:
         self.weights = np.asarray(params.weights_for(self.n_shapes))
         self.va, self.vb, self.omega, self.edge2, self.omega_nodes = [], [], [], [], []
         self._input_fields = input_fields  # owned by the caller, alive with the level
+        self._edge_gradients: list = [None] * self.n_shapes
         for v_i, chi_i in zip(input_fields, mask_fields):
             vg = level.ghosted(v_i)
             vq = cell_values(vg, level.corner, level.N)
@@ -146,10 +149,34 @@ class LevelProblem:
         along them is not.  Returns (w, g, stiffness) at the Gauss points: w (ncell, nq),
         g = grad v_i (ncell, nq, d) and the elastic stiffness (ncell, nq)."""
         lev = self.level
-        vg = lev.ghosted(self._input_fields[i])
-        g = np.einsum("ec,qck->eqk", vg[lev.corner], lev.dN)
+        if self._edge_gradients[i] is None:  # kept: the Hessian models are renewed often
+            vg = lev.ghosted(self._input_fields[i])
+            self._edge_gradients[i] = np.einsum("ec,qck->eqk", vg[lev.corner], lev.dN)
         w, stiff = self._hessian_weights(i)
-        return w, g, stiff
+        return w, self._edge_gradients[i], stiff
+
+    def tangent_stencil(self, i: int, u: PETSc.Vec, V: PETSc.Vec | None = None) -> tuple:
+        """The model of :meth:`hessian_tensor_model` with the elastic stiffness at the
+        deformation x + u instead of the identity: lambda_i omega_i C(D Phi) at the Gauss
+        points, C the parts of known sign of the Hessian of W (``elasticity.tangent_model``,
+        the whole volume term at the Gauss points).  Returns (lo, shape, stencil) for
+        ``Level.add_coupled_stencil``.  Collective (the ghost update of u)."""
+        lev = self.level
+        d = lev.dim
+        ug = lev.ghosted(u, dof=d)
+        w, g, _ = self.hessian_tensor_model(i)
+        if V is not None:  # the Gauss-Newton direction grad V o Phi_i instead of grad v_i
+            vbox, blo, bshape = self._box_values(i, ug, V)
+            points = (lev.x0[:, None, :] + lev.xq[None]
+                      + np.einsum("qc,eck->eqk", lev.N, ug[lev.corner]))
+            g = gradients_at(vbox, blo, bshape, points.reshape(-1, d), d, lev.h,
+                             lev.n).reshape(points.shape)
+        lo = np.array([s for s, _ in lev.ranges])
+        shape = np.array(lev.cell_shape) + 1
+        stencil = coupled_stencil(ug, lev.corner, lev.N, lev.dN, lev.wq,
+                                  self.weights[i] * self.omega[i], w, g, self.material,
+                                  lev.cell_index, lo, shape)
+        return lo, shape, stencil
 
     @property
     def mismatch_factor(self) -> float:

@@ -41,7 +41,7 @@ from .. import compat
 from ..model.energy import LevelProblem
 from ..errors import ConvergenceError
 from .defaults import solver_defaults
-from .riesz import CoupledModel, RieszMap, RieszPC
+from .riesz import CoupledModel, RieszMap, RieszPC, TangentModel
 
 
 @dataclass
@@ -101,6 +101,8 @@ def initial_hessian(problem: LevelProblem, i: int, sigma: float, kind: str, scal
     lev = problem.level
     if kind == "anisotropic":
         return CoupledModel(lev, sigma, problem.hessian_tensor_model(i), scale=scale)
+    if kind == "tangent":  # DeformationSolver puts in the model at each descent's start
+        return TangentModel(lev, sigma, scale=scale)
     return RieszMap(lev, sigma, scale=scale, model=problem.hessian_model(i))
 
 
@@ -137,6 +139,7 @@ class DeformationSolver:
         # the initial Hessian of each shape: the metric R, or R scaled plus a model of the
         # energy's Hessian at the identity (elastic stiffness, Gauss-Newton mismatch)
         self.h0 = [riesz] * problem.n_shapes
+        self.renew_h0 = h0 == "tangent"
         if h0 != "metric":
             self.h0 = [initial_hessian(problem, i, riesz.sigma, h0, h0_scale)
                        for i in range(problem.n_shapes)]
@@ -219,6 +222,8 @@ class DeformationSolver:
     def descend(self, i: int, u: PETSc.Vec, V: PETSc.Vec) -> DescentReport:
         """A few descent steps for shape i from u (updated in place).  Collective."""
         self.current, self.V = i, V
+        if self.renew_h0:
+            self.h0[i].update(*self.problem.tangent_stencil(i, u, V))
         if not math.isfinite(self.tau[i]):
             self.tau[i] = self._initial_tau(i, u, V)
         if self.method == "sd":

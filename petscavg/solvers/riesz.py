@@ -9,6 +9,7 @@ operators (the DM is used for the hierarchy only).
 
 from __future__ import annotations
 
+import numpy as np
 from petsc4py import PETSc
 
 from .. import compat
@@ -142,6 +143,31 @@ class CoupledModel:
     def destroy(self) -> None:
         for obj in (self.ksp, self.matrix):
             obj.destroy()
+
+
+class TangentModel(CoupledModel):
+    """scale R + the tangent model of a shape's Hessian at its current deformation
+    (``LevelProblem.tangent_stencil``), renewed by :meth:`update`, and its inverse by one
+    V-cycle.  Collective."""
+
+    def __init__(self, level: Level, sigma: float, coarsest: int = 2, scale: float = 1.0):
+        d = level.dim
+        self._metric = level.dav.createMat()
+        level.add_weighted(self._metric, scale, scale * 0.5 * sigma**2, dof=d)
+        self._metric.assemble()
+        super().__init__(level, sigma, (0.0, np.zeros((1, 1, d)), 0.0), coarsest, scale)
+
+    def update(self, lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray) -> None:
+        """The metric plus the coupled stencil of the model; the V-cycle is set up again on
+        the next solve.  Collective."""
+        self._metric.copy(self.matrix, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+        self.level.add_coupled_stencil(self.matrix, lo, shape, stencil)
+        self.matrix.assemble()
+        self.ksp.setOperators(self.matrix)
+
+    def destroy(self) -> None:
+        super().destroy()
+        self._metric.destroy()
 
 
 class _ComponentwiseOperator:

@@ -1,0 +1,204 @@
+"""The coupled stencil of the tangent model of a shape's Hessian, compiled with numba.
+
+At each Gauss point of the owned cells, with F = D Phi = Id + D u, the model
+(``elasticity.tangent_model``, which is the plain numpy reference of this kernel) is
+
+    C = alpha Id + sum_r c_r V_r (x) V_r        (V_r in R^{d x d}, c_r >= 0)
+
+with alpha = 2 f'_+ (+ 2 g'_+ I1 in 3D) and the rank-one terms (4 f''_+, F), (a3 Gamma''(det),
+cof F) and, in 3D, (g''_+, d I2 / dF).  Its stiffness between component k of node a and
+component l of node b is
+
+    sum_q w_q s_q [alpha dphi_a . dphi_b delta_kl + sum_r c_r z^r_ak z^r_bl],
+    z^r_ak = sum_i V_r[k, i] dphi_a / dx_i,
+
+and the Gauss-Newton term of the mismatch adds sum_q w_q m_q g_k g_l phi_a phi_b (m the
+weight, g = grad v_i).  So a point costs a few rank-one updates of the (2^d d)^2 element
+matrix instead of the d^4 entries of C contracted with basis gradients.  The result is the
+stencil (nodes, 3^d, d, d) over the box of the owned cells (``Level.add_coupled_stencil``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .elasticity import _ipow, exponent_code
+from .quadrature import corners
+
+_OPTS = dict(cache=True, error_model="numpy")
+
+
+@njit(cache=True, forceinline=True)
+def _slopes(x, weight, half):
+    """(f', f'') of weight |x|^half (x^half for integer half), each clipped at 0 from below."""
+    if weight == 0.0:
+        return 0.0, 0.0
+    n = int(half)
+    if n == half:
+        first = weight * half * _ipow(x, n - 1) if n >= 1 else 0.0
+        second = weight * half * (half - 1.0) * _ipow(x, n - 2) if n >= 2 else 0.0
+    else:
+        ax = max(abs(x), 1e-12)
+        first = weight * half * ax ** (half - 1.0) * (1.0 if x > 0.0 else -1.0)
+        second = weight * half * (half - 1.0) * ax ** (half - 2.0)
+    return max(first, 0.0), max(second, 0.0)
+
+
+@njit(cache=True, forceinline=True)
+def _gamma_second(det, r, s, rc, sc):
+    """Gamma''(det) = s (s + 1) det^(-s-2) + s (r - 1) det^(r-2), by multiplication for
+    integer exponents (codes rc, sc >= 0; pow is slow here)."""
+    if sc >= 0:
+        low = _ipow(1.0 / det, sc + 2)
+    else:
+        low = det ** (-s - 2.0)
+    if rc >= 2:
+        high = _ipow(det, rc - 2)
+    elif rc == 1:
+        high = 1.0 / det
+    else:
+        high = det ** (r - 2.0)
+    return s * (s + 1.0) * low + s * (r - 1.0) * high
+
+
+@njit(**_OPTS)
+def _coupled_stencil(ug, corner, N, dN, wq, stiff, gn_w, gn_g, material, cell_row,
+                     corner_row, offset, stencil):
+    a1, a2, a3, hp, hq, r, s, rc, sc = material
+    ncell, nc = corner.shape
+    nq, d = N.shape[0], ug.shape[1]
+    uc = np.empty((nc, d))
+    F = np.empty((d, d))
+    V = np.empty((3, d, d))  # the rank-one directions F, cof F, d I2 / dF
+    c = np.empty(3)
+    z = np.empty((4, nc, d))
+    Ke = np.empty((nc, nc, d, d))
+    gg = np.zeros((nq, nc, nc))
+    for q in range(nq):
+        for a in range(nc):
+            for b in range(nc):
+                for i in range(d):
+                    gg[q, a, b] += dN[q, a, i] * dN[q, b, i]
+    for e in range(ncell):
+        Ke[:] = 0.0
+        for a in range(nc):
+            for k in range(d):
+                uc[a, k] = ug[corner[e, a], k]
+        base = cell_row[e]
+        for q in range(nq):
+            for k in range(d):
+                for i in range(d):
+                    acc = 1.0 if k == i else 0.0
+                    for a in range(nc):
+                        acc += uc[a, k] * dN[q, a, i]
+                    F[k, i] = acc
+            i1 = 0.0
+            for k in range(d):
+                for i in range(d):
+                    i1 += F[k, i] * F[k, i]
+            f1, f2 = _slopes(i1 - d, a1, hp)
+            if d == 2:
+                if a2 != 0.0:
+                    g1, g2 = _slopes(i1 - d, a2, hq)
+                    f1 += g1
+                    f2 += g2
+                V[1, 0, 0] = F[1, 1]
+                V[1, 0, 1] = -F[1, 0]
+                V[1, 1, 0] = -F[0, 1]
+                V[1, 1, 1] = F[0, 0]
+            else:
+                for k in range(3):
+                    k1, k2 = (k + 1) % 3, (k + 2) % 3
+                    for i in range(3):
+                        i1_, i2_ = (i + 1) % 3, (i + 2) % 3
+                        V[1, k, i] = F[k1, i1_] * F[k2, i2_] - F[k1, i2_] * F[k2, i1_]
+            det = 0.0
+            for i in range(d):
+                det += F[0, i] * V[1, 0, i]
+            if det < 1e-3:
+                det = 1e-3
+            alpha = 2.0 * f1
+            nr = 2
+            for k in range(d):
+                for i in range(d):
+                    V[0, k, i] = F[k, i]
+            c[0] = 4.0 * f2
+            c[1] = a3 * _gamma_second(det, r, s, rc, sc)
+            if d == 3 and a2 != 0.0:
+                i2 = 0.0
+                for k in range(3):
+                    for i in range(3):
+                        i2 += V[1, k, i] * V[1, k, i]
+                g1, g2 = _slopes(i2 - 3.0, a2, hq)
+                alpha += 2.0 * g1 * i1
+                # d I2 / dF = 2 (I1 F - F F^T F)
+                for k in range(3):
+                    for i in range(3):
+                        acc = 0.0
+                        for m in range(3):
+                            fft = 0.0
+                            for j in range(3):
+                                fft += F[k, j] * F[m, j]
+                            acc += fft * F[m, i]
+                        V[2, k, i] = 2.0 * (i1 * F[k, i] - acc)
+                c[2] = g2
+                nr = 3
+            ws = wq[q] * stiff[e, q]
+            wm = wq[q] * gn_w[e, q]
+            for t in range(nr):
+                ct = np.sqrt(ws * c[t])
+                for a in range(nc):
+                    for k in range(d):
+                        acc = 0.0
+                        for i in range(d):
+                            acc += V[t, k, i] * dN[q, a, i]
+                        z[t, a, k] = ct * acc
+            sm = np.sqrt(max(wm, 0.0))
+            for a in range(nc):
+                for k in range(d):
+                    z[nr, a, k] = sm * gn_g[e, q, k] * N[q, a]
+            for a in range(nc):
+                for b in range(nc):
+                    g_ab = ws * alpha * gg[q, a, b]
+                    for k in range(d):
+                        for m in range(d):
+                            acc = g_ab if k == m else 0.0
+                            for t in range(nr + 1):
+                                acc += z[t, a, k] * z[t, b, m]
+                            Ke[a, b, k, m] += acc
+        for a in range(nc):
+            row = base + corner_row[a]
+            for b in range(nc):
+                o = offset[a, b]
+                for k in range(d):
+                    for m in range(d):
+                        stencil[row, o, k, m] += Ke[a, b, k, m]
+
+
+def coupled_stencil(ug: np.ndarray, corner: np.ndarray, N: np.ndarray, dN: np.ndarray,
+                    wq: np.ndarray, stiff: np.ndarray, gn_weight: np.ndarray,
+                    gn_grad: np.ndarray, params, cell_index: np.ndarray, lo: np.ndarray,
+                    shape: np.ndarray) -> np.ndarray:
+    """Stencil (prod(shape), 3^d, d, d) of the tangent model at the displacement ``ug``
+    (ghosted, (nodes, d)): elastic weight ``stiff`` (ncell, nq), Gauss-Newton weight
+    ``gn_weight`` (ncell, nq) and direction ``gn_grad`` (ncell, nq, d); ``params`` = (a1, a2,
+    a3, p, q, r, s); the box arguments as for ``fem.weighted_stencil``."""
+    ncell, dim = cell_index.shape
+    shape = np.asarray(shape, dtype=np.int64)
+    stride = np.cumprod(np.r_[1, shape[:-1]]).astype(np.int64)
+    cs = corners(dim)
+    cell_row = ((np.asarray(cell_index, dtype=np.int64) - lo) * stride).sum(axis=1)
+    corner_row = (cs * stride).sum(axis=1)
+    offset = ((cs[None, :, :] - cs[:, None, :] + 1) * 3 ** np.arange(dim)).sum(axis=2)
+    a1, a2, a3, p, q, r, s = map(float, params)
+    material = (a1, a2, a3, 0.5 * p, 0.5 * q, r, s, exponent_code(r), exponent_code(s))
+    stencil = np.zeros((int(np.prod(shape)), 3**dim, dim, dim))
+    nq = wq.shape[0]
+    _coupled_stencil(np.ascontiguousarray(ug, dtype=float), corner, N, dN, wq,
+                     np.ascontiguousarray(np.broadcast_to(stiff, (ncell, nq)), dtype=float),
+                     np.ascontiguousarray(np.broadcast_to(gn_weight, (ncell, nq)), dtype=float),
+                     np.ascontiguousarray(gn_grad, dtype=float), material,
+                     np.ascontiguousarray(cell_row), np.ascontiguousarray(corner_row),
+                     np.ascontiguousarray(offset), stencil)
+    return stencil
