@@ -55,11 +55,17 @@ OPTIONS = [
     ("composition", str, "q1", "V o Phi_i in the mismatch: q1 (the bilinear V, the paper's) or "
      "c1 (V's quadratic B-spline quasi-interpolant: the mismatch is smooth in the deformations; "
      "2D only)"),
-    ("h0", str, "elastic", "initial Hessian of the LMVM descent: metric (the H1 metric R of (7.4)) "
-     "or elastic (R scaled by -h0_scale plus the elastic stiffness and the Gauss-Newton "
-     "mismatch term at the identity, on every component) or anisotropic (the same with the "
-     "Gauss-Newton term as the tensor grad v_i grad v_i^T: stiff across the edges only)"),
-    ("h0_scale", float, 1.0, "weight of the metric R in -h0 elastic and anisotropic"),
+    ("h0", str, "auto", "initial Hessian of the LMVM descent: tangent (R scaled by -h0_scale "
+     "plus a model of the shape's Hessian at its current deformation, renewed every "
+     "-h0_renew alternations: the parts of known sign of the Hessian of W and the "
+     "Gauss-Newton term of the mismatch along grad V o Phi_i, components coupled), elastic "
+     "(R scaled plus the elastic stiffness and the Gauss-Newton term at the identity, on "
+     "every component), anisotropic (elastic with the Gauss-Newton term as the tensor "
+     "grad v_i grad v_i^T), metric (the H1 metric R of (7.4), the paper's) or auto: tangent "
+     "in 2D, elastic in 3D and with -descent reduced"),
+    ("h0_scale", float, 1.0, "weight of the metric R in -h0 tangent, elastic and anisotropic"),
+    ("h0_renew", int, 4, "-h0 tangent: alternations between renewals of the model (also "
+     "renewed after each checkpoint)"),
     ("stop", str, "gradient", "stopping test of a level: gradient (-gtol and -ftol) or change "
      "(the paper's: the change of (V, Phi_i) below -threshold twice)"),
     ("gtol", float, 1e-2, "converged when sqrt(g^T R^-1 g) of dE/du at the optimal V has fallen "
@@ -145,6 +151,7 @@ class Parameters:
     average_boundary: str = _D["average_boundary"]
     composition: str = _D["composition"]
     h0_scale: float = _D["h0_scale"]
+    h0_renew: int = _D["h0_renew"]
     checkpoint_every: int = _D["checkpoint_every"]
     gtol: float = _D["gtol"]
     ftol: float = _D["ftol"]
@@ -176,6 +183,14 @@ class Parameters:
 
     def shape_list(self) -> list[str]:
         return [s.strip() for s in self.shapes.split(",") if s.strip()]
+
+    def h0_for(self, dim: int) -> str:
+        """The initial Hessian -h0 names, with auto resolved: tangent in 2D; elastic in 3D
+        (there the tangent model's assembly, about 28 us per cell, outweighs what it saves)
+        and with -descent reduced."""
+        if self.h0 != "auto":
+            return self.h0
+        return "tangent" if dim == 2 and self.descent != "reduced" else "elastic"
 
     def weights_for(self, n: int) -> list[float]:
         """Per-shape weights lambda_i, normalised to sum 1 (default 1/n)."""
@@ -225,8 +240,14 @@ class Parameters:
             raise UserError(f"-average_boundary {self.average_boundary}: expected one or natural")
         if self.composition not in ("q1", "c1"):
             raise UserError(f"-composition {self.composition}: expected q1 or c1")
-        if self.h0 not in ("metric", "elastic", "anisotropic", "tangent"):
-            raise UserError(f"-h0 {self.h0}: expected metric, elastic, anisotropic or tangent")
+        if self.h0 not in ("auto", "tangent", "elastic", "anisotropic", "metric"):
+            raise UserError(f"-h0 {self.h0}: expected auto, tangent, elastic, anisotropic or "
+                            "metric")
+        if self.h0 == "tangent" and self.descent == "reduced":
+            raise UserError("-h0 tangent is renewed between the alternations of -descent lmvm "
+                            "or sd; -descent reduced takes elastic, anisotropic or metric")
+        if self.h0_renew < 1:
+            raise UserError(f"-h0_renew {self.h0_renew}: must be at least 1")
         if not self.h0_scale > 0:
             raise UserError(f"-h0_scale {self.h0_scale}: must be positive")
         if self.stop not in ("gradient", "change"):

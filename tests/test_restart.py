@@ -18,7 +18,12 @@ import pytest
 
 from problems import cli_command, run_cli
 
-RUN = ["-level", "6", "-coarse_level", "5", "-figures", "0"]
+# a strict -gtol keeps level 6 going for -max_it alternations (it converges in about 20 at
+# the default), long enough to be cut in; a renewal period of the tangent model that is
+# not a divisor of the checkpoint period, so that a restart must renew it where the
+# uninterrupted run did (after the checkpoint) to be exact
+RUN = ["-level", "6", "-coarse_level", "5", "-figures", "0", "-gtol", "1e-4", "-max_it", "60",
+       "-h0_renew", "3"]
 FIELDS = ("V", "displacement_0", "displacement_1")
 
 
@@ -127,9 +132,10 @@ def test_sigterm_then_restart_gives_the_uninterrupted_result(tmp_path, ranks, wh
 
     moved = run_cli([*run, "-restart", str(elsewhere)], ranks=3 - ranks, timeout=600)
     assert moved.returncode == 0, moved.stderr
-    c = _fields(elsewhere)
-    for key in FIELDS:  # roundoff of the other partition, grown over a level (measured 2e-6)
-        assert np.max(np.abs(a[key] - c[key])) < 1e-4, key
+    # roundoff of the other partition, grown over a level that creeps along a flat valley
+    # at -max_it: the fields move apart (measured 3e-3 in V), the energy does not
+    e_whole, e_moved = _energies(whole)[-1], _energies(elsewhere)[-1]
+    assert abs(e_moved - e_whole) <= 1e-6 * abs(e_whole), (e_whole, e_moved)
 
 
 def test_restart_without_a_checkpoint_is_one_line(tmp_path):

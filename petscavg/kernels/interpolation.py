@@ -123,15 +123,3 @@ def pullback_inverse(points, ubox, fbox, lo, shape, dim, h, n, iterations, A_inv
             out[j] = _interp_grad(fbox, lo, shape, x, dim, h, n, g)
     return out
 
-
-@njit(cache=True)
-def gradients_at(box, lo, shape, points, dim, h, n):
-    """The gradient of the box's Q1 interpolant at each of the points (m, d): (m, d)."""
-    m = points.shape[0]
-    out = np.empty((m, dim))
-    grad = np.empty(dim)
-    for j in range(m):
-        _interp_grad(box, lo, shape, points[j], dim, h, n, grad)
-        for k in range(dim):
-            out[j, k] = grad[k]
-    return out

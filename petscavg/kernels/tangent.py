@@ -62,9 +62,39 @@ def _gamma_second(det, r, s, rc, sc):
     return s * (s + 1.0) * low + s * (r - 1.0) * high
 
 
+@njit(cache=True, forceinline=True)
+def _box_gradient(box, lo, shape, p, d, h, n, t, xi, grad):
+    """grad of the box's Q1 interpolant at p into ``grad`` (0 along a direction where p is
+    outside Omega: V is extended by a constant there); t, xi are scratch of size d."""
+    for k in range(d):
+        grad[k] = 0.0
+    for k in range(d):
+        if p[k] < 0.0 or p[k] > 1.0:
+            return
+        sk = p[k] / h
+        c = min(int(sk), n - 2)
+        t[k] = c - lo[k]
+        xi[k] = sk - c
+    for a in range(2**d):
+        idx = 0
+        stride = 1
+        for k in range(d):
+            idx += (t[k] + ((a >> k) & 1)) * stride
+            stride *= shape[k]
+        f = box[idx] / h
+        for j in range(d):
+            w = f
+            for k in range(d):
+                if k == j:
+                    w = w if (a >> k) & 1 else -w
+                else:
+                    w *= xi[k] if (a >> k) & 1 else 1.0 - xi[k]
+            grad[j] += w
+
+
 @njit(**_OPTS)
-def _coupled_stencil(ug, corner, N, dN, wq, stiff, gn_w, gn_g, material, cell_row,
-                     corner_row, offset, stencil):
+def _coupled_stencil(ug, corner, x0, xq, N, dN, wq, stiff, gn_w, vbox, blo, bshape, h, n,
+                     material, cell_row, corner_row, offset, stencil):
     a1, a2, a3, hp, hq, r, s, rc, sc = material
     ncell, nc = corner.shape
     nq, d = N.shape[0], ug.shape[1]
@@ -74,6 +104,10 @@ def _coupled_stencil(ug, corner, N, dN, wq, stiff, gn_w, gn_g, material, cell_ro
     c = np.empty(3)
     z = np.empty((4, nc, d))
     Ke = np.empty((nc, nc, d, d))
+    p = np.empty(d)
+    grad = np.empty(d)
+    t_ = np.empty(d, dtype=np.int64)
+    xi = np.empty(d)
     gg = np.zeros((nq, nc, nc))
     for q in range(nq):
         for a in range(nc):
@@ -85,14 +119,18 @@ def _coupled_stencil(ug, corner, N, dN, wq, stiff, gn_w, gn_g, material, cell_ro
         for a in range(nc):
             for k in range(d):
                 uc[a, k] = ug[corner[e, a], k]
-        base = cell_row[e]
         for q in range(nq):
             for k in range(d):
+                acc = x0[e, k] + xq[q, k]
+                for a in range(nc):
+                    acc += N[q, a] * uc[a, k]
+                p[k] = acc
                 for i in range(d):
                     acc = 1.0 if k == i else 0.0
                     for a in range(nc):
                         acc += uc[a, k] * dN[q, a, i]
                     F[k, i] = acc
+            _box_gradient(vbox, blo, bshape, p, d, h, n, t_, xi, grad)
             i1 = 0.0
             for k in range(d):
                 for i in range(d):
@@ -111,8 +149,8 @@ def _coupled_stencil(ug, corner, N, dN, wq, stiff, gn_w, gn_g, material, cell_ro
                 for k in range(3):
                     k1, k2 = (k + 1) % 3, (k + 2) % 3
                     for i in range(3):
-                        i1_, i2_ = (i + 1) % 3, (i + 2) % 3
-                        V[1, k, i] = F[k1, i1_] * F[k2, i2_] - F[k1, i2_] * F[k2, i1_]
+                        j1, j2 = (i + 1) % 3, (i + 2) % 3
+                        V[1, k, i] = F[k1, j1] * F[k2, j2] - F[k1, j2] * F[k2, j1]
             det = 0.0
             for i in range(d):
                 det += F[0, i] * V[1, 0, i]
@@ -145,7 +183,6 @@ def _coupled_stencil(ug, corner, N, dN, wq, stiff, gn_w, gn_g, material, cell_ro
                 c[2] = g2
                 nr = 3
             ws = wq[q] * stiff[e, q]
-            wm = wq[q] * gn_w[e, q]
             for t in range(nr):
                 ct = np.sqrt(ws * c[t])
                 for a in range(nc):
@@ -154,36 +191,47 @@ def _coupled_stencil(ug, corner, N, dN, wq, stiff, gn_w, gn_g, material, cell_ro
                         for i in range(d):
                             acc += V[t, k, i] * dN[q, a, i]
                         z[t, a, k] = ct * acc
-            sm = np.sqrt(max(wm, 0.0))
+            sm = np.sqrt(max(wq[q] * gn_w[e, q], 0.0))
             for a in range(nc):
                 for k in range(d):
-                    z[nr, a, k] = sm * gn_g[e, q, k] * N[q, a]
+                    z[nr, a, k] = sm * grad[k] * N[q, a]
+            wa = ws * alpha
             for a in range(nc):
-                for b in range(nc):
-                    g_ab = ws * alpha * gg[q, a, b]
+                for b in range(a, nc):
+                    g_ab = wa * gg[q, a, b]
                     for k in range(d):
                         for m in range(d):
                             acc = g_ab if k == m else 0.0
                             for t in range(nr + 1):
                                 acc += z[t, a, k] * z[t, b, m]
                             Ke[a, b, k, m] += acc
+        base = cell_row[e]
         for a in range(nc):
-            row = base + corner_row[a]
-            for b in range(nc):
+            row_a = base + corner_row[a]
+            for b in range(a, nc):
                 o = offset[a, b]
                 for k in range(d):
                     for m in range(d):
-                        stencil[row, o, k, m] += Ke[a, b, k, m]
+                        stencil[row_a, o, k, m] += Ke[a, b, k, m]
+                if b != a:
+                    row_b = base + corner_row[b]
+                    o = offset[b, a]
+                    for k in range(d):
+                        for m in range(d):
+                            stencil[row_b, o, m, k] += Ke[a, b, k, m]
 
 
-def coupled_stencil(ug: np.ndarray, corner: np.ndarray, N: np.ndarray, dN: np.ndarray,
-                    wq: np.ndarray, stiff: np.ndarray, gn_weight: np.ndarray,
-                    gn_grad: np.ndarray, params, cell_index: np.ndarray, lo: np.ndarray,
-                    shape: np.ndarray) -> np.ndarray:
+def coupled_stencil(ug: np.ndarray, corner: np.ndarray, x0: np.ndarray, xq: np.ndarray,
+                    N: np.ndarray, dN: np.ndarray, wq: np.ndarray, stiff: np.ndarray,
+                    gn_weight: np.ndarray, vbox: np.ndarray, box_lo: np.ndarray,
+                    box_shape: np.ndarray, h: float, n: int, params, cell_index: np.ndarray,
+                    lo: np.ndarray, shape: np.ndarray) -> np.ndarray:
     """Stencil (prod(shape), 3^d, d, d) of the tangent model at the displacement ``ug``
     (ghosted, (nodes, d)): elastic weight ``stiff`` (ncell, nq), Gauss-Newton weight
-    ``gn_weight`` (ncell, nq) and direction ``gn_grad`` (ncell, nq, d); ``params`` = (a1, a2,
-    a3, p, q, r, s); the box arguments as for ``fem.weighted_stencil``."""
+    ``gn_weight`` (ncell, nq) along the gradient of V (nodal values ``vbox`` on the node box
+    [box_lo, box_lo + box_shape) of the grid of n nodes per direction, spacing h) at the
+    deformed Gauss points x0 + xq + u; ``params`` = (a1, a2, a3, p, q, r, s); [lo, lo + shape)
+    the node box of the owned cells (``cell_index``), as for ``fem.weighted_stencil``."""
     ncell, dim = cell_index.shape
     shape = np.asarray(shape, dtype=np.int64)
     stride = np.cumprod(np.r_[1, shape[:-1]]).astype(np.int64)
@@ -195,10 +243,11 @@ def coupled_stencil(ug: np.ndarray, corner: np.ndarray, N: np.ndarray, dN: np.nd
     material = (a1, a2, a3, 0.5 * p, 0.5 * q, r, s, exponent_code(r), exponent_code(s))
     stencil = np.zeros((int(np.prod(shape)), 3**dim, dim, dim))
     nq = wq.shape[0]
-    _coupled_stencil(np.ascontiguousarray(ug, dtype=float), corner, N, dN, wq,
+    _coupled_stencil(np.ascontiguousarray(ug, dtype=float), corner, x0, xq, N, dN, wq,
                      np.ascontiguousarray(np.broadcast_to(stiff, (ncell, nq)), dtype=float),
                      np.ascontiguousarray(np.broadcast_to(gn_weight, (ncell, nq)), dtype=float),
-                     np.ascontiguousarray(gn_grad, dtype=float), material,
-                     np.ascontiguousarray(cell_row), np.ascontiguousarray(corner_row),
-                     np.ascontiguousarray(offset), stencil)
+                     np.ascontiguousarray(vbox, dtype=float),
+                     np.asarray(box_lo, dtype=np.int64), np.asarray(box_shape, dtype=np.int64),
+                     float(h), int(n), material, np.ascontiguousarray(cell_row),
+                     np.ascontiguousarray(corner_row), np.ascontiguousarray(offset), stencil)
     return stencil

@@ -28,7 +28,6 @@ from ..grid.level import Level
 from ..errors import UserError
 from ..kernels import assembly, smooth
 from ..kernels.elasticity import density
-from ..kernels.interpolation import gradients_at
 from ..kernels.tangent import coupled_stencil
 from ..kernels.fem import cell_values, corner_volume, gradient_norm2
 
@@ -161,27 +160,22 @@ class LevelProblem:
         w, stiff = self._hessian_weights(i)
         return w, self._edge_gradients[i], stiff
 
-    def tangent_stencil(self, i: int, u: PETSc.Vec, V: PETSc.Vec | None = None) -> tuple:
-        """The model of :meth:`hessian_tensor_model` with the elastic stiffness at the
-        deformation x + u instead of the identity: lambda_i omega_i C(D Phi) at the Gauss
-        points, C the parts of known sign of the Hessian of W (``elasticity.tangent_model``,
-        the whole volume term at the Gauss points).  Returns (lo, shape, stencil) for
-        ``Level.add_coupled_stencil``.  Collective (the ghost update of u)."""
+    def tangent_stencil(self, i: int, u: PETSc.Vec, V: PETSc.Vec) -> tuple:
+        """A model of the Hessian of shape i's objective at (u, V): the elastic stiffness at
+        the deformation x + u, lambda_i omega_i C(D Phi) at the Gauss points with C the parts
+        of known sign of the Hessian of W (``elasticity.tangent_model``, the whole volume term
+        at the Gauss points), plus the Gauss-Newton term of the mismatch, 2 gamma / (n eps)
+        (va + vb) grad V grad V^T at Phi(x).  Returns (lo, shape, stencil) for
+        ``Level.add_coupled_stencil``.  Collective (the ghost update of u, the box of V)."""
         lev = self.level
-        d = lev.dim
-        ug = lev.ghosted(u, dof=d)
-        w, g, _ = self.hessian_tensor_model(i)
-        if V is not None:  # the Gauss-Newton direction grad V o Phi_i instead of grad v_i
-            vbox, blo, bshape = self._box_values(i, ug, V)
-            points = (lev.x0[:, None, :] + lev.xq[None]
-                      + np.einsum("qc,eck->eqk", lev.N, ug[lev.corner]))
-            g = gradients_at(vbox, blo, bshape, points.reshape(-1, d), d, lev.h,
-                             lev.n).reshape(points.shape)
+        ug = lev.ghosted(u, dof=lev.dim)
+        vbox, blo, bshape = self._box_values(i, ug, V)
+        w, _ = self._hessian_weights(i)
         lo = np.array([s for s, _ in lev.ranges])
         shape = np.array(lev.cell_shape) + 1
-        stencil = coupled_stencil(ug, lev.corner, lev.N, lev.dN, lev.wq,
-                                  self.weights[i] * self.omega[i], w, g, self.material,
-                                  lev.cell_index, lo, shape)
+        stencil = coupled_stencil(ug, lev.corner, lev.x0, lev.xq, lev.N, lev.dN, lev.wq,
+                                  self.weights[i] * self.omega[i], w, vbox, blo, bshape,
+                                  lev.h, lev.n, self.material, lev.cell_index, lo, shape)
         return lo, shape, stencil
 
     @property

@@ -117,7 +117,7 @@ class DeformationSolver:
     prefix = "phi_"
 
     def __init__(self, problem: LevelProblem, riesz: RieszMap, steps: int, method: str,
-                 h0: str = "metric", h0_scale: float = 1.0):
+                 h0: str = "metric", h0_scale: float = 1.0, renew: int = 4):
         self.problem = problem
         self.riesz = riesz
         lev = problem.level
@@ -139,7 +139,11 @@ class DeformationSolver:
         # the initial Hessian of each shape: the metric R, or R scaled plus a model of the
         # energy's Hessian at the identity (elastic stiffness, Gauss-Newton mismatch)
         self.h0 = [riesz] * problem.n_shapes
-        self.renew_h0 = h0 == "tangent"
+        # -h0 tangent: the model is renewed every `renew` descents of a shape and at the
+        # first descent after a restart of the histories (so that a level continued from a
+        # checkpoint renews it where the uninterrupted run did)
+        self.renew_every = renew if h0 == "tangent" else 0
+        self._stale = [True] * problem.n_shapes
         if h0 != "metric":
             self.h0 = [initial_hessian(problem, i, riesz.sigma, h0, h0_scale)
                        for i in range(problem.n_shapes)]
@@ -167,6 +171,7 @@ class DeformationSolver:
         for i, tao in enumerate(self.taos):
             tao.destroy()
             self.taos[i] = self._new_tao(i)
+        self._stale = [True] * self.problem.n_shapes
 
     def state(self) -> dict:
         """What the next descents depend on besides u and V (after restart_histories)."""
@@ -222,8 +227,9 @@ class DeformationSolver:
     def descend(self, i: int, u: PETSc.Vec, V: PETSc.Vec) -> DescentReport:
         """A few descent steps for shape i from u (updated in place).  Collective."""
         self.current, self.V = i, V
-        if self.renew_h0:
+        if self.renew_every and (self._stale[i] or self.descents[i] % self.renew_every == 0):
             self.h0[i].update(*self.problem.tangent_stencil(i, u, V))
+            self._stale[i] = False
         if not math.isfinite(self.tau[i]):
             self.tau[i] = self._initial_tau(i, u, V)
         if self.method == "sd":

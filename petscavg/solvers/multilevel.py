@@ -284,8 +284,8 @@ class Averager:
                 vsolver.destroy()
                 problem.destroy()
             return V, us, inputs, masks, summary
-        descent = DeformationSolver(problem, riesz, prm.descent_steps, prm.descent, prm.h0,
-                                    prm.h0_scale)
+        descent = DeformationSolver(problem, riesz, prm.descent_steps, prm.descent,
+                                    prm.h0_for(level.dim), prm.h0_scale, prm.h0_renew)
         nodes = level.n**level.dim
         V_old = V.duplicate()
         u_old = [u.duplicate() for u in us]
@@ -437,8 +437,8 @@ class Averager:
                 fields.destroy()
 
         h0 = None
-        if prm.h0 != "metric":
-            h0 = [initial_hessian(problem, i, prm.sigma, prm.h0, prm.h0_scale)
+        if prm.h0_for(level.dim) != "metric":
+            h0 = [initial_hessian(problem, i, prm.sigma, prm.h0_for(level.dim), prm.h0_scale)
                   for i in range(problem.n_shapes)]
         descent = ReducedDescent(problem, riesz, vsolver, max_it=prm.max_it, gtol=prm.gtol,
                                  ftol=prm.ftol, monitor=monitor, h0=h0)

@@ -1,0 +1,198 @@
+"""-h0 tangent: the model of the Hessian of W, its compiled coupled stencil, its matrix, and
+what it does for the descent."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+from petsc4py import PETSc
+
+from petscavg.grid.level import create_hierarchy
+from petscavg.kernels.elasticity import cofactor, stress, tangent_model
+from petscavg.kernels.fem import tensor_stencil, weighted_stencil
+from petscavg.kernels.tangent import coupled_stencil
+
+from conftest import SHARED_DATA
+from problems import run_cli
+
+R = S = 2.0
+
+
+def _hessian(F, params, h=1e-6):
+    """d^2 W / dF^2 (d^2, d^2) by central differences of the stress, and d^2 det / dF^2."""
+    d = F.shape[0]
+    H = np.zeros((d * d, d * d))
+    D2 = np.zeros((d * d, d * d))
+    for m in range(d * d):
+        E = np.zeros(d * d)
+        E[m] = h
+        E = E.reshape(d, d)
+        H[:, m] = ((stress(F + E, params) - stress(F - E, params)) / (2 * h)).ravel()
+        D2[:, m] = ((cofactor(F + E) - cofactor(F - E)) / (2 * h)).ravel()
+    return H, D2
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_model_is_the_hessian_less_the_indefinite_volume_part(d):
+    """Stretched matrices (I1 > d, so f' >= 0) of a material without the area term: the only
+    part of the Hessian left out is a3 Gamma'(det) d^2 det."""
+    rng = np.random.default_rng(d)
+    a3 = 0.7
+    params = (1.0, 0.0, a3, 4, 4, R, S)
+    for _ in range(5):
+        F = 1.3 * np.eye(d) + 0.2 * rng.standard_normal((d, d))
+        H, D2 = _hessian(F, params)
+        det = np.linalg.det(F)
+        gamma1 = a3 * S * (det ** (R - 1) - det ** (-S - 1))
+        C = tangent_model(F, params)
+        assert np.abs(C + gamma1 * D2 - H).max() < 1e-7 * np.abs(H).max()
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_model_is_symmetric_positive_semidefinite(d):
+    """Compressed, stretched and sheared matrices, integer and other exponents, with the area
+    term: C = C^T >= 0 (the exact Hessian is indefinite for some of them)."""
+    rng = np.random.default_rng(10 + d)
+    F = np.eye(d) + 0.4 * rng.standard_normal((200, d, d))
+    F = F[np.linalg.det(F) > 0.05]
+    indefinite = 0
+    for params in [(1.0, 0.5, 1.0, 4, 4, R, S), (1.0, 0.5, 1.0, 3, 5, 1.5, 2.5),
+                   (1.0, 0.0, 1.0, 2, 2, R, S)]:
+        C = tangent_model(F, params)
+        assert np.allclose(C, np.swapaxes(C, -1, -2), atol=1e-12 * np.abs(C).max())
+        low = np.linalg.eigvalsh(C).min(axis=-1)
+        assert np.all(low >= -1e-10 * np.abs(C).max(axis=(-1, -2)))
+        indefinite += sum(np.linalg.eigvalsh(_hessian(f, params)[0]).min() < 0 for f in F[:20])
+    assert indefinite > 0  # the model is not vacuous: the Hessian itself is indefinite there
+
+
+def _cells(d, n):
+    grids = np.meshgrid(*[np.arange(n - 1)] * d, indexing="ij")[::-1]
+    return np.stack([g.ravel() for g in grids], axis=1)  # x fastest
+
+
+def _box_gradient_numpy(box, n, h, points):
+    """grad of the Q1 interpolant of nodal values box (n^d, x fastest) at points (m, d)."""
+    m, d = points.shape
+    inside = np.all((points >= 0) & (points <= 1), axis=1)
+    s = np.clip(points, 0, 1) / h
+    t = np.minimum(s.astype(int), n - 2)
+    xi = s - t
+    grad = np.zeros((m, d))
+    for a in range(2**d):
+        bits = [(a >> k) & 1 for k in range(d)]
+        idx = sum((t[:, k] + bits[k]) * n**k for k in range(d))
+        f = box[idx] / h
+        for j in range(d):
+            w = f * (1.0 if bits[j] else -1.0)
+            for k in range(d):
+                if k != j:
+                    w = w * (xi[:, k] if bits[k] else 1.0 - xi[:, k])
+            grad[:, j] += w
+    return grad * inside[:, None]
+
+
+@pytest.mark.parametrize("d, params", [(2, (1.0, 0.0, 1.0, 4, 4, R, S)),
+                                       (2, (1.0, 0.5, 1.0, 4, 2, R, S)),
+                                       (3, (1.0, 0.3, 1.0, 4, 4, R, S)),
+                                       (3, (1.0, 0.3, 1.0, 3, 5, 1.5, 2.5))])
+def test_coupled_stencil_is_the_numpy_model(d, params):
+    """The compiled stencil (rank-one updates, grad V at the deformed points) against the
+    model assembled from tangent_model's tensor and the Gauss-Newton term in numpy."""
+    from petscavg.kernels.quadrature import corners, gauss_rule, q1_basis
+
+    rng = np.random.default_rng(d)
+    n = 5
+    h = 1.0 / (n - 1)
+    xq, wq = gauss_rule(d)
+    N, dN = q1_basis(xq)
+    xq, wq, dN = xq * h, wq * h**d, np.ascontiguousarray(dN / h)
+    cells = _cells(d, n)
+    corner = np.ascontiguousarray(((cells[:, None, :] + corners(d)[None]) * n ** np.arange(d))
+                                  .sum(axis=-1))
+    ug = 0.1 * h * rng.standard_normal((n**d, d))
+    ncell, nq = cells.shape[0], wq.size
+    stiff = rng.uniform(0.1, 1.0, (ncell, nq))
+    w = rng.uniform(0.0, 2.0, (ncell, nq))
+    box = rng.uniform(0.0, 1.0, n**d)
+    x0 = cells * h
+    lo, shape = np.zeros(d, dtype=int), np.full(d, n)
+    got = coupled_stencil(ug, corner, x0, xq, np.ascontiguousarray(N), dN, wq, stiff, w, box,
+                          lo, shape, h, n, params, cells, lo, shape)
+
+    F = np.einsum("eck,qci->eqki", ug[corner], dN) + np.eye(d)
+    C = (tangent_model(F, params) * stiff[:, :, None, None]).reshape(ncell, nq, d, d, d, d)
+    points = x0[:, None, :] + xq[None] + np.einsum("qc,eck->eqk", N, ug[corner])
+    g = _box_gradient_numpy(box, n, h, points.reshape(-1, d)).reshape(ncell, nq, d)
+    want = np.zeros_like(got)
+    for k in range(d):
+        for m in range(d):
+            want[:, :, k, m] = (tensor_stencil(C[:, :, k, :, m, :], wq, dN, cells, lo, shape)
+                                + weighted_stencil(w * g[..., k] * g[..., m], 0.0, wq, N, dN,
+                                                   cells, lo, shape))
+    assert np.abs(got - want).max() < 1e-12 * np.abs(want).max()
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("d", [2, 3])
+def test_coupled_matrix_is_the_blockwise_one(d):
+    """Level.add_coupled_stencil puts every (k, l) coupling where add_stencil's blocks do,
+    on any partition."""
+    lev = create_hierarchy(PETSc.COMM_WORLD, d, 3, 3)[-1]
+    rng = np.random.default_rng(1)
+    lo = np.array([s for s, _ in lev.ranges])
+    shape = np.array(lev.cell_shape) + 1
+    stencil = rng.standard_normal((int(np.prod(shape)), 3**d, d, d))
+    A, B = lev.dav.createMat(), lev.dav.createMat()
+    lev.add_coupled_stencil(A, lo, shape, stencil)
+    for k in range(d):
+        for m in range(d):
+            lev.add_stencil(B, lo, shape, stencil[:, :, k, m], dof=d, block=(k, m))
+    A.assemble()
+    B.assemble()
+    scale = B.norm()
+    B.axpy(-1.0, A)
+    assert B.norm() <= 1e-14 * scale
+    for obj in (A, B):
+        obj.destroy()
+    lev.destroy()
+
+
+def _level(out, k=-1):
+    with open(os.path.join(out, "summary.json"), encoding="utf-8") as f:
+        return json.load(f)["levels"][k]
+
+
+def test_tangent_model_converges_the_bars_in_fewer_alternations(tmp_path):
+    """The bars' 33^2 level from the identity: both initial Hessians reach the stopping
+    test; the model at the current deformation in well under half the alternations of the
+    model at the identity (measured 28-32 against 81)."""
+    one = ["-level", "5", "-coarse_level", "5", "-figures", "0"]
+    lv = {}
+    for h0 in ("tangent", "elastic"):
+        result = run_cli([*one, "-h0", h0, "-outdir", str(tmp_path / h0)], timeout=300)
+        assert result.returncode == 0, result.stderr
+        lv[h0] = _level(tmp_path / h0)
+        assert lv[h0]["reason"] == "CONVERGED_GRADIENT", lv[h0]
+        assert min(lv[h0]["min_det"]) > 0.5
+    assert lv["tangent"]["alternations"] < 0.5 * lv["elastic"]["alternations"]
+
+
+@pytest.mark.data
+def test_apple_pair_converges_with_the_tangent_model(tmp_path):
+    """MPEG-7 apple-1,2 on 33^2 (real shapes; a stalk compressed next to the soft exterior):
+    the default descent converges (measured 42-68 alternations); with the model at the
+    identity it stops at 200 with |g|/max|g| about 4e-2."""
+    folder = os.path.join(SHARED_DATA, "2d", "mpeg7_ce_shape1")
+    if not os.path.isdir(folder):
+        pytest.skip(f"{folder} is absent")
+    names = [os.path.join(folder, f"apple-{k}.gif") for k in (1, 2)]
+    result = run_cli([*names, "-level", "5", "-coarse_level", "5", "-figures", "0",
+                      "-max_it", "150", "-outdir", str(tmp_path)], timeout=300)
+    assert result.returncode == 0, result.stderr
+    lv = _level(tmp_path)
+    assert lv["reason"] == "CONVERGED_GRADIENT", lv
+    assert min(lv["min_det"]) > 0
