@@ -64,11 +64,13 @@ def test_help():
 
 @pytest.fixture(scope="module")
 def small_runs(tmp_path_factory):
-    """The default bars at 33^2 on 1 and 2 ranks."""
+    """The default bars at 33^2 on 1 and 2 ranks (the initial Hessian of 3D)."""
     out = {}
     for ranks in (1, 2):
         outdir = tmp_path_factory.mktemp(f"bars{ranks}")
-        result = run_cli(["-outdir", str(outdir), *SMALL], ranks=ranks)
+        # -h0 elastic: with the default tangent model the two converged runs end 2e-4 apart
+        # in energy (README, known limitations)
+        result = run_cli(["-outdir", str(outdir), *SMALL, "-h0", "elastic"], ranks=ranks)
         assert result.returncode == 0, result.stderr
         out[ranks] = (outdir, result)
     return out

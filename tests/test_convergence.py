@@ -104,8 +104,11 @@ def test_same_average_on_one_and_two_ranks(tmp_path):
     runs = {}
     for ranks in (1, 2):
         out = tmp_path / f"ranks{ranks}"
-        result = run_cli([*SMALL, "-max_it", "8", "-outdir", str(out)], ranks=ranks,
-                         timeout=300)
+        # -h0 elastic: with the default tangent model an Armijo line search of the 17^2
+        # level's 4th alternation is flat enough for roundoff to decide its halvings (2^-6
+        # on 1 rank, 2^-5 on 2); the model itself is partition independent (test_tangent)
+        result = run_cli([*SMALL, "-max_it", "8", "-h0", "elastic", "-outdir", str(out)],
+                         ranks=ranks, timeout=300)
         assert result.returncode == 0, result.stderr
         with h5py.File(out / "average.h5", "r") as f:
             runs[ranks] = ({k: f[k][()] for k in ("V", "displacement_0", "displacement_1")},

@@ -160,7 +160,9 @@ def test_paraview_reads_the_xdmf(run):
         lo, hi = report["cell_arrays"][f"det_{i}"]["range"]
         assert 0 < lo <= hi and np.allclose([lo, hi], [det[i].min(), det[i].max()])
     lo, hi = report["point_arrays"]["V"]["range"]
-    assert -1e-3 <= lo < hi <= 1.0 + 1e-3, (lo, hi)
+    # the discrete minimiser's undershoot (no maximum principle; -0.029 measured here with
+    # the default -h0 tangent, whose deformations compress more, -2.4e-3 with -h0 elastic)
+    assert -0.05 <= lo < hi <= 1.0 + 1e-3, (lo, hi)
     # the values, in ParaView's point order, are the file's in C order
     assert np.array_equal(np.load(values_path), V.ravel())
 

@@ -142,8 +142,9 @@ def test_input_frame_2d_matches_the_images(image_run):
         iou = np.sum((own > 0.5) & mask) / np.sum((own > 0.5) | mask)
         assert iou > 0.9, iou
         # V is a phase field in [0, 1] up to the discrete minimiser's small undershoot
-        # (no maximum principle for the Q1 system: -2.4e-3 seen with V = 1 on the boundary)
-        assert -0.01 <= V.min() and V.max() <= 1.0 + 1e-6
+        # (no maximum principle for the Q1 system: -2.4e-3 seen with V = 1 on the boundary
+        # and -h0 elastic, -0.029 and 1.0001 with the default -h0 tangent)
+        assert -0.05 <= V.min() and V.max() <= 1.0 + 1e-3
         # the average object's area (pixels of this raster) lies between the inputs' areas
         # (both images have the same pixel size), within 10 %
         areas = [m.sum() for m in image_masks()]

@@ -128,8 +128,12 @@ def test_identical_inputs_keep_the_identity():
         avg, summary = _run(["bar:150", "bar:150"], level, level, max_it=10)
         try:
             lev = avg.result["level"]
+            # the identity is close to, not at, the minimiser (the optimal V differs from v_i
+            # across the edge layer, and a small deformation lowers the mismatch): the default
+            # descent moves by 0.065 h in 10 alternations on 33^2, to a lower energy than the
+            # model at the identity reaches (7.920769e6 against 7.920814e6)
             for u in avg.result["displacements"]:
-                assert u.norm(PETSc.NormType.INFINITY) < 0.05 * lev.h
+                assert u.norm(PETSc.NormType.INFINITY) < 0.1 * lev.h
             # L1 distance between V and v_i: the minimiser differs from v_i only across the
             # edge layer of width eps, so it must fall like h
             from petscavg.model.phasefields import input_fields

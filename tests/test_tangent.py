@@ -196,3 +196,21 @@ def test_apple_pair_converges_with_the_tangent_model(tmp_path):
     lv = _level(tmp_path)
     assert lv["reason"] == "CONVERGED_GRADIENT", lv
     assert min(lv["min_det"]) > 0
+
+
+def test_model_is_partition_independent():
+    """The renewed model (stencil, matrix, V-cycle) at a smooth state gives the same product
+    and inverse on 1 and 2 ranks, to roundoff."""
+    import subprocess
+
+    from problems import cli_command
+
+    values = []
+    for ranks in (1, 2):
+        cmd, env = cli_command([], ranks, module="partition_probe")
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120,
+                             cwd=os.path.dirname(__file__))
+        assert out.returncode == 0, out.stderr
+        values.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    for key in values[0]:  # measured: 7e-11 relative for the V-cycle (entries up to 1e10)
+        assert abs(values[0][key] - values[1][key]) <= 1e-9 * abs(values[0][key]), key

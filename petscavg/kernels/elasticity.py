@@ -36,7 +36,7 @@ from numba import njit
 MAX_INT_EXPONENT = 16
 
 
-@njit(cache=True, forceinline=True)
+@njit(cache=True, forceinline=True, error_model="numpy")
 def _power(x, k):
     """x^k for integer k, |x|^k otherwise; returns (value, derivative)."""
     ki = int(k)
@@ -51,7 +51,7 @@ def _power(x, k):
     return val, k * val / x
 
 
-@njit(cache=True, forceinline=True)
+@njit(cache=True, forceinline=True, error_model="numpy")
 def exponent_code(k):
     """k as an integer if it is one in [0, MAX_INT_EXPONENT], else -1."""
     if k >= 0.0 and k <= MAX_INT_EXPONENT and int(k) == k:
@@ -59,7 +59,7 @@ def exponent_code(k):
     return -1
 
 
-@njit(cache=True, forceinline=True)
+@njit(cache=True, forceinline=True, error_model="numpy")
 def _ipow(x, n):
     """x^n for an integer 0 <= n, by multiplication (the same products as numba's x**n)."""
     if n == 0:
@@ -85,7 +85,7 @@ def _ipow(x, n):
     return r
 
 
-@njit(cache=True, forceinline=True)
+@njit(cache=True, forceinline=True, error_model="numpy")
 def _power_coded(x, k, code):
     """``_power(x, k)`` with k's ``exponent_code``: plain multiplications for small integers."""
     if code >= 1:
@@ -108,7 +108,7 @@ def material_constants(a1, a2, a3, p, q, r, s):
             exponent_code(s), s / r, (r + s) / r)
 
 
-@njit(cache=True, forceinline=True)
+@njit(cache=True, forceinline=True, error_model="numpy")
 def _volume_term(det, mc):
     """det^(-s) + s/r det^r - (r + s)/r and its derivative s (det^(r-1) - det^(-s-1))."""
     r, s, rc, sc, c_sr, c_rs = mc[5], mc[6], mc[9], mc[10], mc[11], mc[12]
@@ -128,7 +128,7 @@ def _volume_term(det, mc):
     return dms + c_sr * dr - c_rs, s * (drm1 - dms1)
 
 
-@njit(cache=True, forceinline=True)
+@njit(cache=True, forceinline=True, error_model="numpy")
 def density_stress_2d(F00, F01, F10, F11, mc, want_stress):
     """(W, det, P00, P01, P10, P11) of the 2x2 matrix F; P = 0 if not want_stress."""
     det = F00 * F11 - F01 * F10
@@ -158,7 +158,7 @@ def density_stress_2d(F00, F01, F10, F11, mc, want_stress):
             kf * F11 + k3 * F00)
 
 
-@njit(cache=True, forceinline=True)
+@njit(cache=True, forceinline=True, error_model="numpy")
 def density_stress_3d(F00, F01, F02, F10, F11, F12, F20, F21, F22, mc, want_stress):
     """(W, det, P00, P01, ..., P22) of the 3x3 matrix F; P = 0 if not want_stress."""
     c00 = F11 * F22 - F12 * F21
@@ -229,14 +229,14 @@ def density_stress_3d(F00, F01, F02, F10, F11, F12, F20, F21, F22, mc, want_stre
 SIMD_MAX_EXPONENT = 4
 
 
-@njit(cache=True, forceinline=True)
+@njit(cache=True, forceinline=True, error_model="numpy")
 def simd_exponents(mc):
     """True if the branch-free kernels handle the material's exponents."""
     m = SIMD_MAX_EXPONENT
     return (0 <= mc[7] <= m and 0 <= mc[8] <= m and 1 <= mc[9] <= m and 0 <= mc[10] <= m)
 
 
-@njit(cache=True, forceinline=True)
+@njit(cache=True, forceinline=True, error_model="numpy")
 def _ipow_small(x, n):
     """x^n for n in 0..4 (selects, no branches once compiled)."""
     x2 = x * x
@@ -252,7 +252,7 @@ def _ipow_small(x, n):
     return r
 
 
-@njit(cache=True, forceinline=True)
+@njit(cache=True, forceinline=True, error_model="numpy")
 def _power_small(x, n):
     """(x^n, n x^(n-1)) for n in 0..4."""
     xm = _ipow_small(x, n - 1 if n > 0 else 0)
@@ -264,7 +264,7 @@ def _power_small(x, n):
     return val, der
 
 
-@njit(cache=True, forceinline=True)
+@njit(cache=True, forceinline=True, error_model="numpy")
 def _volume_term_small(det, mc):
     """``_volume_term`` for r in 1..4, s in 0..4, det > 0 (garbage otherwise)."""
     drm1 = _ipow_small(det, mc[9] - 1)
@@ -273,7 +273,7 @@ def _volume_term_small(det, mc):
     return dms + mc[11] * (drm1 * det) - mc[12], mc[6] * (drm1 - dms * inv)
 
 
-@njit(cache=True, forceinline=True)
+@njit(cache=True, forceinline=True, error_model="numpy")
 def density_stress_2d_simd(F00, F01, F10, F11, mc):
     """``density_stress_2d(..., want_stress=True)`` without branches; needs simd_exponents."""
     a1, a2, a3 = mc[0], mc[1], mc[2]
@@ -298,7 +298,7 @@ def density_stress_2d_simd(F00, F01, F10, F11, mc):
     return W, det, P00, P01, P10, P11
 
 
-@njit(cache=True, forceinline=True)
+@njit(cache=True, forceinline=True, error_model="numpy")
 def density_stress_3d_simd(F00, F01, F02, F10, F11, F12, F20, F21, F22, mc, with_a2):
     """``density_stress_3d(..., want_stress=True)`` without branches; needs simd_exponents.
 
@@ -355,7 +355,7 @@ def density_stress_3d_simd(F00, F01, F02, F10, F11, F12, F20, F21, F22, mc, with
     return (W, det, P00, P01, P02, P10, P11, P12, P20, P21, P22)
 
 
-@njit(cache=True, forceinline=True)
+@njit(cache=True, forceinline=True, error_model="numpy")
 def _density_stress_mc(F, P, dim, mc):
     if dim == 2:
         W, det, P00, P01, P10, P11 = density_stress_2d(F[0, 0], F[0, 1], F[1, 0], F[1, 1],

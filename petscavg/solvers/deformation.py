@@ -102,7 +102,7 @@ def initial_hessian(problem: LevelProblem, i: int, sigma: float, kind: str, scal
     if kind == "anisotropic":
         return CoupledModel(lev, sigma, problem.hessian_tensor_model(i), scale=scale)
     if kind == "tangent":  # DeformationSolver puts in the model at each descent's start
-        return TangentModel(lev, sigma, scale=scale)
+        return TangentModel(lev, sigma, problem.hessian_model(i)[1], scale=scale)
     return RieszMap(lev, sigma, scale=scale, model=problem.hessian_model(i))
 
 

@@ -146,14 +146,22 @@ class CoupledModel:
 
 
 class TangentModel(CoupledModel):
-    """scale R + the tangent model of a shape's Hessian at its current deformation
-    (``LevelProblem.tangent_stencil``), renewed by :meth:`update`, and its inverse by one
-    V-cycle.  Collective."""
+    """scale R + floor K[s] + the tangent model of a shape's Hessian at its current
+    deformation (``LevelProblem.tangent_stencil``), renewed by :meth:`update`, and its
+    inverse by one V-cycle.  Collective.
 
-    def __init__(self, level: Level, sigma: float, coarsest: int = 2, scale: float = 1.0):
+    s is the elastic stiffness at the identity on every component (``-h0 elastic``'s) and
+    ``floor`` its share (TANGENT_FLOOR): W's Hessian at the identity has no shear stiffness
+    (the length term is quartic in a shear for p = 4), and without a floor the model lets a
+    descent step far along those nearly free directions (two copies of one bar drifted by
+    0.35 h in 10 alternations)."""
+
+    def __init__(self, level: Level, sigma: float, stiffness, coarsest: int = 2,
+                 scale: float = 1.0, floor: float = 0.1):
         d = level.dim
         self._metric = level.dav.createMat()
-        level.add_weighted(self._metric, scale, scale * 0.5 * sigma**2, dof=d)
+        level.add_weighted(self._metric, scale, scale * 0.5 * sigma**2 + floor * stiffness,
+                           dof=d)
         self._metric.assemble()
         super().__init__(level, sigma, (0.0, np.zeros((1, 1, d)), 0.0), coarsest, scale)
 
