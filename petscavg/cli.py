@@ -109,7 +109,8 @@ def performance(mpi, params, n_shapes: int, dim: int) -> dict:
 
     perf = {
         "peak_memory_mb_per_rank": mpi.allgather(peak_memory_mb()),
-        "estimated_memory_mb_per_rank": estimate_mb(params.level, dim, n_shapes, mpi.size),
+        "estimated_memory_mb_per_rank": estimate_mb(params.level, dim, n_shapes, mpi.size,
+                                                    params.h0_for(dim) == "tangent"),
         "kernel_calls_per_rank": mpi.allgather(k.calls),
         "kernel_points_per_rank": mpi.allgather(k.points),
         "kernel_seconds_per_rank": mpi.allgather(k.seconds),
@@ -208,10 +209,13 @@ def check_memory(params, n_shapes: int, dim: int, mpi) -> None:
 
     from .inputs.memory import available_mb, describe, estimate_mb
 
+    if dim == 3 and params.h0 == "tangent":
+        raise UserError("-h0 tangent is built for 2D inputs (in 3D one V-cycle of it gave the "
+                        "line searches no descent on the KiTS19 kidneys); use -h0 elastic")
     if dim == 3 and params.level > 9:
         raise UserError(f"-level {params.level}: 3D grids finer than 513^3 exceed PETSc's "
                         "32-bit indices")
-    per_rank = estimate_mb(params.level, dim, n_shapes, mpi.size)
+    per_rank = estimate_mb(params.level, dim, n_shapes, mpi.size, params.h0_for(dim) == "tangent")
     node = mpi.Split_type(MPI.COMM_TYPE_SHARED)
     here, first = node.size, node.rank == 0
     node.Free()

@@ -186,8 +186,7 @@ class Parameters:
 
     def h0_for(self, dim: int) -> str:
         """The initial Hessian -h0 names, with auto resolved: tangent in 2D; elastic in 3D
-        (there the tangent model's assembly, about 28 us per cell, outweighs what it saves)
-        and with -descent reduced."""
+        (the tangent model is built for 2D) and with -descent reduced."""
         if self.h0 != "auto":
             return self.h0
         return "tangent" if dim == 2 and self.descent != "reduced" else "elastic"

@@ -214,3 +214,14 @@ def test_model_is_partition_independent():
         values.append(json.loads(out.stdout.strip().splitlines()[-1]))
     for key in values[0]:  # measured: 7e-11 relative for the V-cycle (entries up to 1e10)
         assert abs(values[0][key] - values[1][key]) <= 1e-9 * abs(values[0][key]), key
+
+
+@pytest.mark.parametrize("args, text", [
+    (["cylinder:180", "cylinder:120", "-h0", "tangent"], "-h0 tangent is built for 2D"),
+    (["-h0", "tangent", "-descent", "reduced"], "-descent reduced takes"),
+    (["-h0_renew", "0"], "-h0_renew 0: must be at least 1"),
+])
+def test_tangent_options_refused_in_one_line(tmp_path, args, text):
+    result = run_cli([*args, "-level", "5", "-outdir", str(tmp_path)], timeout=120)
+    assert result.returncode == 2
+    assert result.stderr.count("petscavg: error:") == 1 and text in result.stderr, result.stderr

@@ -17,7 +17,11 @@ shapes, level 7 with 4 shapes, level 8 on 2 ranks; 3D levels 4, 5 and 6 with 2 s
 with 4 shapes and on 2 ranks.  Measured (MiB): 2D level 7 296, level 8 482 (396 on 2 ranks),
 level 9 1193, level 7 with 4 shapes 333; 3D level 4 269, level 5 475 (388 on 2 ranks),
 level 6 2032, level 5 with 4 shapes 595.  B, a, b and r were fitted to these and rounded up,
-so that the estimate lies 5-20 % above what was measured.  The pictures and surfaces that
+so that the estimate lies 5-20 % above what was measured.  The tangent initial Hessian
+(``-h0 tangent``, the 2D default) adds t_d n bytes per node, distributed: its coupled dof-d
+matrix and the metric it starts from, their multigrid levels and the stencil of a renewal,
+per shape (2D: measured 860 MiB against 625 estimated without it for five 257^2 shapes on 2
+ranks, i.e. 1490 bytes per node and shape; t_2 = 1600).  The pictures and surfaces that
 the ranks draw afterwards and large source images are not counted.
 
 Not collective: pure Python (plus ``/proc`` and the cgroup files for what is available).
@@ -41,6 +45,8 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".vtk", ".vtu", ".msh", ".mesh"
 BASE_MB = 250.0
 # bytes per node of the finest level: a_d, b_d (distributed), r_d (on every rank), per d
 PER_NODE = {2: (1800.0, 720.0, 650.0), 3: (3900.0, 900.0, 1060.0)}
+# t_d: bytes per node and shape of the tangent model (built for 2D only)
+TANGENT_PER_NODE = {2: 1600.0, 3: 0.0}  # 2D only
 
 
 def nodes(level: int, dim: int) -> int:
@@ -48,9 +54,13 @@ def nodes(level: int, dim: int) -> int:
     return (2**level + 1) ** dim
 
 
-def estimate_mb(level: int, dim: int, n_shapes: int, ranks: int) -> float:
-    """Estimated peak resident memory of one rank (MB)."""
+def estimate_mb(level: int, dim: int, n_shapes: int, ranks: int,
+                tangent: bool = False) -> float:
+    """Estimated peak resident memory of one rank (MB); ``tangent``: with the tangent
+    initial Hessian."""
     a, b, r = PER_NODE[dim]
+    if tangent:
+        b += TANGENT_PER_NODE[dim]
     n = nodes(level, dim)
     return BASE_MB + n * ((a + b * n_shapes) / max(ranks, 1) + r * n_shapes) / 2**20
 
