@@ -12,7 +12,7 @@ from petsc4py import PETSc
 
 from petscavg.grid.level import create_hierarchy
 from petscavg.kernels.elasticity import cofactor, stress, tangent_model
-from petscavg.kernels.fem import tensor_stencil, weighted_stencil
+from petscavg.kernels.fem import stencil_layout, weighted_stencil
 from petscavg.kernels.tangent import coupled_stencil
 
 from conftest import SHARED_DATA
@@ -67,6 +67,17 @@ def test_model_is_symmetric_positive_semidefinite(d):
         assert np.all(low >= -1e-10 * np.abs(C).max(axis=(-1, -2)))
         indefinite += sum(np.linalg.eigvalsh(_hessian(f, params)[0]).min() < 0 for f in F[:20])
     assert indefinite > 0  # the model is not vacuous: the Hessian itself is indefinite there
+
+
+def tensor_stencil(tensor, wq, dN, cell_index, lo, shape):
+    """Reference: the stencil of sum_q w_q grad phi_a^T S grad phi_b, S (ncell, nq, d, d),
+    by einsum and np.add.at."""
+    cell_row, corner_row, offset = stencil_layout(cell_index, lo, shape)
+    element = np.einsum("eqij,qai,qbj,q->eab", tensor, dN, dN, wq)
+    stencil = np.zeros((int(np.prod(shape)), 3 ** cell_index.shape[1]))
+    rows = cell_row[:, None, None] + corner_row[None, :, None] + 0 * offset[None]
+    np.add.at(stencil, (rows, np.broadcast_to(offset, rows.shape)), element)
+    return stencil
 
 
 def _cells(d, n):

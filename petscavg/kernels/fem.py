@@ -66,6 +66,21 @@ def _weighted_stencil(mass_weight, stiff_weight, wnn, wgg, cell_row, corner_row,
                 stencil[row, offset[a, b]] += acc
 
 
+def stencil_layout(cell_index: np.ndarray, lo: np.ndarray, shape: np.ndarray) -> tuple:
+    """Where the cells' couplings go in a stencil over the node box [lo, lo + shape): the box
+    row of each cell's lowest corner (ncell,), each corner's offset from it in rows (2^d,),
+    and the stencil offset index of corner b seen from corner a (2^d, 2^d)."""
+    dim = cell_index.shape[1]
+    shape = np.asarray(shape, dtype=np.int64)
+    stride = np.cumprod(np.r_[1, shape[:-1]]).astype(np.int64)
+    cs = corners(dim)
+    cell_row = ((np.asarray(cell_index, dtype=np.int64) - lo) * stride).sum(axis=1)
+    corner_row = (cs * stride).sum(axis=1)
+    offset = ((cs[None, :, :] - cs[:, None, :] + 1) * 3 ** np.arange(dim)).sum(axis=2)
+    return (np.ascontiguousarray(cell_row), np.ascontiguousarray(corner_row),
+            np.ascontiguousarray(offset))
+
+
 def weighted_stencil(mass_weight: np.ndarray, stiff_weight: np.ndarray, wq: np.ndarray,
                      N: np.ndarray, dN: np.ndarray, cell_index: np.ndarray, lo: np.ndarray,
                      shape: np.ndarray) -> np.ndarray:
@@ -79,56 +94,13 @@ def weighted_stencil(mass_weight: np.ndarray, stiff_weight: np.ndarray, wq: np.n
     nq = wq.shape[0]
     mass_weight = np.ascontiguousarray(np.broadcast_to(mass_weight, (ncell, nq)), dtype=float)
     stiff_weight = np.ascontiguousarray(np.broadcast_to(stiff_weight, (ncell, nq)), dtype=float)
-    shape = np.asarray(shape, dtype=np.int64)
-    stride = np.cumprod(np.r_[1, shape[:-1]]).astype(np.int64)
-    cs = corners(dim)
-    cell_row = ((np.asarray(cell_index, dtype=np.int64) - lo) * stride).sum(axis=1)
-    corner_row = (cs * stride).sum(axis=1)
-    offset = ((cs[None, :, :] - cs[:, None, :] + 1) * 3 ** np.arange(dim)).sum(axis=2)
+    cell_row, corner_row, offset = stencil_layout(cell_index, lo, shape)
     wnn = np.einsum("q,qa,qb->qab", wq, N, N)
     wgg = np.einsum("q,qak,qbk->qab", wq, dN, dN)
     stencil = np.zeros((int(np.prod(shape)), 3**dim))
-    _weighted_stencil(mass_weight, stiff_weight, wnn, wgg, np.ascontiguousarray(cell_row),
-                      np.ascontiguousarray(corner_row), np.ascontiguousarray(offset), stencil)
+    _weighted_stencil(mass_weight, stiff_weight, wnn, wgg, cell_row, corner_row, offset,
+                      stencil)
     return stencil
-
-
-def tensor_stencil(tensor: np.ndarray, wq: np.ndarray, dN: np.ndarray, cell_index: np.ndarray,
-                   lo: np.ndarray, shape: np.ndarray) -> np.ndarray:
-    """Stencil (prod(shape), 3^d) of the stiffness L[S] with a tensor S (ncell, nq, d, d) at
-    the Gauss points, sum_e sum_q w_q grad phi_a^T S grad phi_b, over the owned cells (the
-    arguments as for :func:`weighted_stencil`)."""
-    ncell, dim = cell_index.shape
-    shape = np.asarray(shape, dtype=np.int64)
-    stride = np.cumprod(np.r_[1, shape[:-1]]).astype(np.int64)
-    cs = corners(dim)
-    cell_row = ((np.asarray(cell_index, dtype=np.int64) - lo) * stride).sum(axis=1)
-    corner_row = (cs * stride).sum(axis=1)
-    offset = ((cs[None, :, :] - cs[:, None, :] + 1) * 3 ** np.arange(dim)).sum(axis=2)
-    nq, nc = dN.shape[0], dN.shape[1]
-    wgg = np.einsum("q,qai,qbj->qabij", wq, dN, dN).reshape(nq, nc, nc, dim * dim)
-    stencil = np.zeros((int(np.prod(shape)), 3**dim))
-    _tensor_stencil(np.ascontiguousarray(tensor, dtype=float).reshape(ncell, nq, dim * dim),
-                    np.ascontiguousarray(wgg), np.ascontiguousarray(cell_row),
-                    np.ascontiguousarray(corner_row), np.ascontiguousarray(offset), stencil)
-    return stencil
-
-
-@njit(**_OPTS)
-def _tensor_stencil(tensor, wgg, cell_row, corner_row, offset, stencil):
-    """Add sum_q sum_ij S_eqij wgg_qabij of every owned cell e into the stencil."""
-    ncell, nq, dd = tensor.shape
-    nc = corner_row.shape[0]
-    for e in range(ncell):
-        base = cell_row[e]
-        for a in range(nc):
-            row = base + corner_row[a]
-            for b in range(nc):
-                acc = 0.0
-                for q in range(nq):
-                    for m in range(dd):
-                        acc += tensor[e, q, m] * wgg[q, a, b, m]
-                stencil[row, offset[a, b]] += acc
 
 
 @njit(**_OPTS)

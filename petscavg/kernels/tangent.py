@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit
 
 from .elasticity import _ipow, exponent_code
-from .quadrature import corners
+from .fem import stencil_layout
 
 _OPTS = dict(cache=True, error_model="numpy")
 
@@ -233,12 +233,7 @@ def coupled_stencil(ug: np.ndarray, corner: np.ndarray, x0: np.ndarray, xq: np.n
     deformed Gauss points x0 + xq + u; ``params`` = (a1, a2, a3, p, q, r, s); [lo, lo + shape)
     the node box of the owned cells (``cell_index``), as for ``fem.weighted_stencil``."""
     ncell, dim = cell_index.shape
-    shape = np.asarray(shape, dtype=np.int64)
-    stride = np.cumprod(np.r_[1, shape[:-1]]).astype(np.int64)
-    cs = corners(dim)
-    cell_row = ((np.asarray(cell_index, dtype=np.int64) - lo) * stride).sum(axis=1)
-    corner_row = (cs * stride).sum(axis=1)
-    offset = ((cs[None, :, :] - cs[:, None, :] + 1) * 3 ** np.arange(dim)).sum(axis=2)
+    cell_row, corner_row, offset = stencil_layout(cell_index, lo, shape)
     a1, a2, a3, p, q, r, s = map(float, params)
     material = (a1, a2, a3, 0.5 * p, 0.5 * q, r, s, exponent_code(r), exponent_code(s))
     stencil = np.zeros((int(np.prod(shape)), 3**dim, dim, dim))
@@ -248,6 +243,5 @@ def coupled_stencil(ug: np.ndarray, corner: np.ndarray, x0: np.ndarray, xq: np.n
                      np.ascontiguousarray(np.broadcast_to(gn_weight, (ncell, nq)), dtype=float),
                      np.ascontiguousarray(vbox, dtype=float),
                      np.asarray(box_lo, dtype=np.int64), np.asarray(box_shape, dtype=np.int64),
-                     float(h), int(n), material, np.ascontiguousarray(cell_row),
-                     np.ascontiguousarray(corner_row), np.ascontiguousarray(offset), stencil)
+                     float(h), int(n), material, cell_row, corner_row, offset, stencil)
     return stencil
