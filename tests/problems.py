@@ -10,6 +10,7 @@ from petscavg.grid.level import create_hierarchy
 from petscavg.options import Parameters
 from petscavg.model.phasefields import input_fields
 from petscavg.inputs.shapes import generated_shape
+from petscavg.post.bars import bend_angle  # noqa: F401  (the tests import it from here)
 
 
 def small_problem(dim: int = 2, level: int = 4, specs=None, **overrides):
@@ -46,41 +47,6 @@ def smooth_scalar(lev, seed: int = 1) -> PETSc.Vec:
     v = lev.da.createGlobalVec()
     v.setArray(0.5 + 0.4 * np.cos(np.pi * (x @ k)))
     return v
-
-
-def bend_angle(h5_path: str, spec: str = "bar:180", shape: int = 0) -> float:
-    """Bend angle (degrees) of the image of a generated bar's arms under its deformation.
-
-    Points on each arm's centre line (away from the fold and the ends) are mapped by
-    Phi = x + u(x), a line is fitted to each arm, and the angle between the two arms,
-    pointing away from the fold, is returned (180 = straight).
-    """
-    import h5py
-    from scipy.interpolate import RegularGridInterpolator
-
-    from petscavg.inputs.shapes import GENERATORS
-
-    kind, _, arg = spec.partition(":")
-    inside = GENERATORS[kind](arg, 2)
-    fold = inside.fold
-    with h5py.File(h5_path, "r", driver=None) as f:
-        u = f[f"displacement_{shape}"][...]
-    n = u.shape[0]
-    x = np.linspace(0.0, 1.0, n)
-    interp = [RegularGridInterpolator((x, x), u[..., k]) for k in range(2)]  # (y, x) order
-    directions = []
-    for end in inside.ends:
-        t = np.linspace(0.3, 0.9, 25)[:, None]
-        pts = fold + t * (end - fold)
-        yx = pts[:, ::-1]
-        mapped = pts + np.stack([interp[k](yx) for k in range(2)], axis=1)
-        centred = mapped - mapped.mean(axis=0)
-        direction = np.linalg.svd(centred)[2][0]
-        if direction @ (mapped[-1] - mapped[0]) < 0:
-            direction = -direction
-        directions.append(direction)
-    cosine = np.clip(directions[0] @ directions[1], -1.0, 1.0)
-    return float(np.degrees(np.arccos(cosine)))
 
 
 def run_cli(args, ranks: int = 1, timeout: float = 600, cwd=None, module: str = "petscavg"):
