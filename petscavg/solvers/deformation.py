@@ -4,7 +4,14 @@ For shape i and fixed V, TAO (prefix ``phi_``) minimises u_i -> lambda_i W_i + g
 a line search; the objective returns the derivative (a dual vector), and an SPD operator H_i
 turns it into a direction:
 
-* ``-h0 elastic`` (default): H_i = R + K[lambda_i c omega_i] + M[2 gamma/(n eps) (va + vb)
+* ``-h0 tangent`` (default in 2D): H_i = R + a model of the Hessian at the current (u_i, V),
+  renewed every ``-h0_renew`` descents of the shape and after each restart of the histories
+  (``LevelProblem.tangent_stencil``, ``TangentModel``): the parts of known sign of the Hessian
+  of W at D Phi_i, the Gauss-Newton term of the mismatch along grad V o Phi_i, and a floor of
+  a tenth of the elastic stiffness below.  A model at the identity underestimates the
+  curvature about 30-fold where a region is compressed (apple-1,2's stalk at det 0.3) and
+  is wrong in kind there (stiff against a change of volume only).
+* ``-h0 elastic`` (default in 3D): H_i = R + K[lambda_i c omega_i] + M[2 gamma/(n eps) (va + vb)
   |grad v_i|^2], the H1 metric R = M + sigma^2/2 K of (7.4) plus a model of the Hessian of the
   objective at the identity: the elastic stiffness (c the stretch modulus of W, omega_i the
   material weight, 1 in the object and delta outside) and the Gauss-Newton term of the
@@ -13,8 +20,9 @@ turns it into a direction:
   and the line searches stall (measured on the bars' 17^2 and 33^2 levels).
 * ``-h0 metric``: H_i = R, the paper's choice.
 
-Each H_i is one assembled scalar operator per shape, applied component by component and
-inverted by one PCMG V-cycle (``RieszMap``).  The descent:
+Each elastic H_i is one assembled scalar operator per shape, applied component by component
+and inverted by one PCMG V-cycle (``RieszMap``); the tangent one is a coupled dof-d operator
+(``TangentModel``).  The descent:
 
 * ``-descent lmvm`` (default): TAO LMVM with H_i as initial Hessian (its inverse is applied
   through a PCPYTHON);

@@ -151,7 +151,7 @@ class TangentModel(CoupledModel):
     inverse by one V-cycle.  Collective.
 
     s is the elastic stiffness at the identity on every component (``-h0 elastic``'s) and
-    ``floor`` its share (TANGENT_FLOOR): W's Hessian at the identity has no shear stiffness
+    ``floor`` its share (0.1): W's Hessian at the identity has no shear stiffness
     (the length term is quartic in a shear for p = 4), and without a floor the model lets a
     descent step far along those nearly free directions (two copies of one bar drifted by
     0.35 h in 10 alternations)."""
