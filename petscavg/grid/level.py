@@ -137,6 +137,10 @@ class Level:
         grids = np.meshgrid(*axes[::-1], indexing="ij")[::-1]
         return np.stack([g.ravel() for g in grids], axis=1)
 
+    def cell_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The node box [lo, lo + shape) that holds every corner of the owned cells."""
+        return np.array([s for s, _ in self.ranges]), np.array(self.cell_shape) + 1
+
     def owned_box(self) -> tuple[np.ndarray, np.ndarray]:
         lo = np.array([s for s, _ in self.ranges])
         return lo, np.array(self.owned_shape)
@@ -207,8 +211,7 @@ class Level:
         points of the owned cells, arrays or scalars) into ``mat``: the scalar operator, or
         with dof > 1 the same on every component or on the ``block`` (k, l) only
         (:meth:`add_stencil`).  Not collective (assembly is left to the caller)."""
-        lo = np.array([s for s, _ in self.ranges])
-        shape = np.array(self.cell_shape) + 1
+        lo, shape = self.cell_box()
         stencil = weighted_stencil(mass_weight, stiff_weight, self.wq, self.N, self.dN,
                                    self.cell_index, lo, shape)
         self.add_stencil(mat, lo, shape, stencil, dof=dof, block=block)
@@ -216,8 +219,7 @@ class Level:
     def _element_stencil(self, element: np.ndarray) -> tuple:
         """Stencil of a constant element matrix summed over the owned cells."""
         d = self.dim
-        lo = np.array([s for s, _ in self.ranges])
-        shape = np.array(self.cell_shape) + 1
+        lo, shape = self.cell_box()
         stencil = np.zeros((int(np.prod(shape)), 3**d))
         cs = corners(d)
         rel = self.cell_index - lo

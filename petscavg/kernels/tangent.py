@@ -13,7 +13,7 @@ component l of node b is
     z^r_ak = sum_i V_r[k, i] dphi_a / dx_i,
 
 and the Gauss-Newton term of the mismatch adds sum_q w_q m_q g_k g_l phi_a phi_b (m the
-weight, g = grad v_i).  So a point costs a few rank-one updates of the (2^d d)^2 element
+weight, g = grad V at the deformed point, from V's nodal values on a box).  So a point costs a few rank-one updates of the (2^d d)^2 element
 matrix instead of the d^4 entries of C contracted with basis gradients.  The result is the
 stencil (nodes, 3^d, d, d) over the box of the owned cells (``Level.add_coupled_stencil``).
 """

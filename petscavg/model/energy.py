@@ -96,7 +96,6 @@ class LevelProblem:
         self.va, self.vb, self.omega, self.edge2, self.omega_nodes = [], [], [], [], []
         self._zero_q = np.zeros((level.num_cells, level.wq.size)) if self.c1 else None
         self._input_fields = input_fields  # owned by the caller, alive with the level
-        self._edge_gradients: list = [None] * self.n_shapes
         for v_i, chi_i in zip(input_fields, mask_fields):
             vg = level.ghosted(v_i)
             vq = cell_values(vg, level.corner, level.N)
@@ -154,11 +153,10 @@ class LevelProblem:
         along them is not.  Returns (w, g, stiffness) at the Gauss points: w (ncell, nq),
         g = grad v_i (ncell, nq, d) and the elastic stiffness (ncell, nq)."""
         lev = self.level
-        if self._edge_gradients[i] is None:  # kept: the Hessian models are renewed often
-            vg = lev.ghosted(self._input_fields[i])
-            self._edge_gradients[i] = np.einsum("ec,qck->eqk", vg[lev.corner], lev.dN)
+        vg = lev.ghosted(self._input_fields[i])
+        g = np.einsum("ec,qck->eqk", vg[lev.corner], lev.dN)
         w, stiff = self._hessian_weights(i)
-        return w, self._edge_gradients[i], stiff
+        return w, g, stiff
 
     def tangent_stencil(self, i: int, u: PETSc.Vec, V: PETSc.Vec) -> tuple:
         """A model of the Hessian of shape i's objective at (u, V): the elastic stiffness at
@@ -171,8 +169,7 @@ class LevelProblem:
         ug = lev.ghosted(u, dof=lev.dim)
         vbox, blo, bshape = self._box_values(i, ug, V)
         w, _ = self._hessian_weights(i)
-        lo = np.array([s for s, _ in lev.ranges])
-        shape = np.array(lev.cell_shape) + 1
+        lo, shape = lev.cell_box()
         stencil = coupled_stencil(ug, lev.corner, lev.x0, lev.xq, lev.N, lev.dN, lev.wq,
                                   self.weights[i] * self.omega[i], w, vbox, blo, bshape,
                                   lev.h, lev.n, self.material, lev.cell_index, lo, shape)

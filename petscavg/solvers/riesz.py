@@ -158,12 +158,15 @@ class TangentModel(CoupledModel):
 
     def __init__(self, level: Level, sigma: float, stiffness, coarsest: int = 2,
                  scale: float = 1.0, floor: float = 0.1):
-        d = level.dim
+        self.level = level
+        self.sigma = sigma
         self._metric = level.dav.createMat()
         level.add_weighted(self._metric, scale, scale * 0.5 * sigma**2 + floor * stiffness,
-                           dof=d)
+                           dof=level.dim)
         self._metric.assemble()
-        super().__init__(level, sigma, (0.0, np.zeros((1, 1, d)), 0.0), coarsest, scale)
+        self.matrix = self._metric.duplicate(copy=True)  # the model goes in at update
+        self.ksp = _vcycle(self.prefix, self.matrix, level.dav, level.level - coarsest + 1,
+                           smoother="pbjacobi")
 
     def update(self, lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray) -> None:
         """The metric plus the coupled stencil of the model; the V-cycle is set up again on
