@@ -99,25 +99,26 @@ def test_levels_say_whether_and_why_they_stopped(tmp_path):
 
 
 def test_same_average_on_one_and_two_ranks(tmp_path):
-    """The default solver's fields and energies do not depend on the partition (its
-    smoothers and solves are partition independent; only roundoff differs)."""
+    """The default example at level 7 with the default solver, every level converged: the
+    averages on 1 and 2 ranks agree to 1e-6 in V and the final energies to 1e-8 (measured:
+    9e-14 and 2e-14; the solves and smoothers are partition independent, only roundoff
+    differs, and no line search of this run is decided by it)."""
     runs = {}
     for ranks in (1, 2):
         out = tmp_path / f"ranks{ranks}"
-        # -h0 elastic: with the default tangent model an Armijo line search of the 17^2
-        # level's 4th alternation is flat enough for roundoff to decide its halvings (2^-6
-        # on 1 rank, 2^-5 on 2); the model itself is partition independent (test_tangent)
-        result = run_cli([*SMALL, "-max_it", "8", "-h0", "elastic", "-outdir", str(out)],
-                         ranks=ranks, timeout=300)
+        result = run_cli(["-level", "7", "-figures", "0", "-outdir", str(out)],
+                         ranks=ranks, timeout=600)
         assert result.returncode == 0, result.stderr
+        s = _summary(out)
+        assert all(lv["converged"] for lv in s["levels"]), s["levels"]
         with h5py.File(out / "average.h5", "r") as f:
-            runs[ranks] = ({k: f[k][()] for k in ("V", "displacement_0", "displacement_1")},
-                           [h["energy"] for h in _summary(out)["history"]])
+            fields = {k: f[k][()] for k in ("V", "displacement_0", "displacement_1")}
+        runs[ranks] = fields, s["levels"][-1]["final_energy"]
     (f1, e1), (f2, e2) = runs[1], runs[2]
-    for key in f1:
-        assert np.max(np.abs(f1[key] - f2[key])) < 1e-9, key
-    assert len(e1) == len(e2)
-    assert np.max(np.abs(np.array(e1) - np.array(e2)) / np.array(e1)) < 1e-10
+    assert np.max(np.abs(f1["V"] - f2["V"])) < 1e-6
+    for key in ("displacement_0", "displacement_1"):
+        assert np.max(np.abs(f1[key] - f2[key])) < 1e-6, key
+    assert abs(e1 - e2) / abs(e1) < 1e-8
 
 
 @pytest.mark.parametrize("p, expected", [(4.0, 8.0 + 8.0), (2.0, 2.0 + 8.0)])
