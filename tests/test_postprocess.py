@@ -330,17 +330,19 @@ def test_marching_surface_touching_the_boundary_is_closed():
     assert surfaces.marching_surface(np.zeros((n, n, n)), 1.0 / (n - 1)) is None
 
 
+@pytest.mark.parametrize("angle", [0.0, 30.0])  # axis-aligned (axis by axis) and rotated
 @pytest.mark.parametrize("dim", [2, 3])
-def test_omega_to_raster_is_exact_for_linear_fields(dim):
+def test_omega_to_raster_is_exact_for_linear_fields(dim, angle):
     n = 33
     h = 1.0 / (n - 1)
     x = np.linspace(0.0, 1.0, n)
     grids = np.meshgrid(*([x] * dim), indexing="ij")  # x, y, z order
     slope = np.array([0.3, -0.2, 0.5][:dim])
     field = (0.1 + sum(s * g for s, g in zip(slope, grids))).T  # to C order
-    t = np.radians(30)
+    t = np.radians(angle)
     rotation = np.eye(dim)
-    rotation[:2, :2] = [[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]]
+    if angle:
+        rotation[:2, :2] = [[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]]
     frame = Frame(40.0 * rotation, np.arange(1.0, dim + 1.0), "mm")
     affine = np.eye(dim + 1)
     affine[:dim, :dim] = np.diag([1.5, -0.8, 1.2][:dim])
@@ -353,6 +355,44 @@ def test_omega_to_raster_is_exact_for_linear_fields(dim):
     expected = (0.1 + omega @ slope).reshape(index.shape[:-1]).T
     assert values.shape == shape and values.dtype == np.float32
     assert np.allclose(values, expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("angle", [0.0, 20.0])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_fields_on_a_raster_larger_than_omega_are_computed_on_its_block(dim, angle):
+    """A raster that extends far beyond Omega (a kidney in a whole CT): the block Omega
+    covers holds every voxel where the field differs from its value outside, and the field
+    computed on the block alone is the one computed on the whole raster; axis-aligned, the
+    axis-by-axis interpolation is scipy's, edges included."""
+    n = 17
+    rng = np.random.default_rng(dim)
+    field = rng.random((n,) * dim)
+    t = np.radians(angle)
+    rotation = np.eye(dim)
+    rotation[:2, :2] = [[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]]
+    frame = Frame(30.0 * rotation, np.full(dim, 50.0), "mm")
+    affine = np.eye(dim + 1)
+    affine[:dim, :dim] = np.diag([0.8, -0.9, 2.5][:dim])
+    affine[1, dim] = 160.0  # the y axis flipped: index 0 at the top
+    shape = (40, 200, 150)[-dim:]
+    whole = nifti.omega_to_raster(field, 1.0 / (n - 1), frame, shape, affine, cval=-1.0)
+    block = nifti.omega_block(frame, shape, affine)
+    inside = np.zeros(shape, bool)
+    inside[block] = True
+    assert np.all(whole[~inside] == -1.0) and np.any(whole[inside] != -1.0)
+    assert inside.sum() < 0.5 * inside.size  # the point: a small part of the raster
+    assert np.array_equal(nifti.on_raster(field, 1.0 / (n - 1), frame, shape, affine, -1.0),
+                          whole)
+    if angle == 0.0:
+        from scipy import ndimage
+
+        reverse = np.eye(dim)[::-1]
+        linear = np.linalg.solve(frame.matrix, affine[:dim, :dim]) * (n - 1)
+        shift = np.linalg.solve(frame.matrix, affine[:dim, dim] - frame.offset) * (n - 1)
+        scipy = ndimage.affine_transform(field, reverse @ linear @ reverse, reverse @ shift,
+                                         output_shape=shape, order=1, mode="constant",
+                                         cval=-1.0, prefilter=False)
+        assert np.allclose(whole, scipy, atol=1e-6)
 
 
 def test_isometry_range():

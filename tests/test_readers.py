@@ -543,6 +543,11 @@ def test_expand_inputs(tmp_path):
         expand_inputs([str(tmp_path / "nothing*.png")])
     with pytest.raises(UserError, match=r"absent\.txt: no such list file"):
         expand_inputs([str(tmp_path / "absent.txt")])
+    # a table of coordinates (outline landmarks, polygons) is not a list of files
+    table = tmp_path / "shapes.txt"
+    table.write_text("# x y\n1.0035 1.0102\n0.93 -603\n")
+    with pytest.raises(UserError, match=r"shapes\.txt: line 2 holds numbers, not a file name"):
+        expand_inputs([str(table)])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -65,15 +65,29 @@ def _expand_file(path: str, depth: int) -> list[str]:
         raise UserError(f"{path}: cannot read the list file ({one_line(err)})") from None
     base = os.path.dirname(path)
     out = []
-    for line in lines:
+    for number, line in enumerate(lines, 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
+        if _numbers(line):
+            raise UserError(f"{path}: line {number} holds numbers, not a file name: a .txt "
+                            "input is a list of input files, one per line (coordinates of "
+                            "outlines are not read; rasterise them to images first)")
         line = os.path.expanduser(line)
         out.extend(_expand(line if os.path.isabs(line) else os.path.join(base, line), depth + 1))
     if not out:
         raise UserError(f"{path}: the list file names no input")
     return out
+
+
+def _numbers(line: str) -> bool:
+    """Whether a line is whitespace- or comma-separated numbers only (a table, not a path)."""
+    try:
+        for token in line.replace(",", " ").split():
+            float(token)
+    except ValueError:
+        return False
+    return True
 
 
 def one_line(err: BaseException) -> str:

@@ -61,17 +61,19 @@ def postprocess(outdir: str, comm=None, figures: bool = True,
     return written
 
 
-def _kind(outdir: str) -> tuple[int, bool]:
-    """The run's dimension, and whether its input 0 is a NIfTI volume with a raster."""
+def _kind(outdir: str) -> tuple[int, bool, list]:
+    """The run's dimension, whether its input 0 is a NIfTI volume with a raster, and the
+    inputs that have a raster of their own."""
     with Result(outdir) as result:
         return result.dim, (result.dim == 3 and nifti.is_nifti_source(result.sources[0])
-                            and result.input_shapes[0] is not None)
+                            and result.input_shapes[0] is not None), \
+            nifti.input_frame_tasks(result)
 
 
-def _tasks(outdir: str, kind: tuple[int, bool], figures: bool, length_range,
+def _tasks(outdir: str, kind: tuple[int, bool, list], figures: bool, length_range,
            det_range) -> list:
     """The independent pieces of the post-processing, the costliest first."""
-    dim, nifti_input = kind
+    dim, nifti_input, rasters = kind
 
     def on_result(work):
         def run() -> list[str]:
@@ -84,7 +86,8 @@ def _tasks(outdir: str, kind: tuple[int, bool], figures: bool, length_range,
         tasks.append(on_result(lambda r: surfaces.write_surfaces(r, picture=figures)))
     if figures:
         tasks += pictures.figure_tasks(outdir, length_range=length_range, det_range=det_range)
-    tasks.append(on_result(nifti.write_input_frames))
+    # one piece per input raster: 5 kidney CTs of 512^2 x 261 voxels are minutes otherwise
+    tasks += [on_result(lambda r, i=i: nifti.write_input_frame(r, i)) for i in rasters]
     if nifti_input:
         tasks.append(on_result(nifti.write_nifti))
     return tasks
