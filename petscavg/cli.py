@@ -59,10 +59,22 @@ def collectively(mpi, step, *args):
 
 
 def load_shapes(params, comm) -> list:
-    """The input shapes, as MaskShape objects, checked collectively.  Collective."""
+    """The input shapes, as MaskShape objects, checked collectively: read on rank 0, the
+    others get their summaries (no rasters; the solver sends each rank its part of the
+    distances).  Collective."""
+    shapes = _read_on_root(params, comm)
+    summaries = comm.bcast([s.summary() for s in shapes] if comm.rank == 0 else None, root=0)
+    return shapes if comm.rank == 0 else summaries
+
+
+def _read_on_root(params, comm) -> list:
+    """The shapes on rank 0 ([] elsewhere), their errors agreed on.  Collective."""
     from .inputs.shapes import GENERATORS, generated_shape
 
     shapes, error = [], None
+    if comm.rank != 0:
+        agree(comm, None)
+        return shapes
     try:
         specs = params.shape_list()
         resolution = params.resolution or 2**params.level + 1

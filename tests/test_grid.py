@@ -65,3 +65,30 @@ def test_prolongation_is_exact_for_affine_fields():
     interp.mult(vc, vf)
     xf = fine.node_coordinates()
     assert np.allclose(vf.getArray(), 0.3 + 2 * xf[:, 0] - xf[:, 1], atol=1e-14)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim", [2, 3])
+def test_each_rank_holds_its_block_of_the_distances(dim):
+    """Rank 0 holds the raster, the others its summary; after distribute_distances every
+    rank answers the signed distance at its owned nodes of every level from its block, with
+    the values of the whole field, and after release_rasters no rank holds a raster."""
+    from petscavg.inputs.shapes import generated_shape
+    from petscavg.model.phasefields import distribute_distances, release_rasters
+
+    comm = PETSc.COMM_WORLD
+    mpi = comm.tompi4py()
+    levels = create_hierarchy(comm, dim, 2, 4)
+    spec = "bar:118" if dim == 2 else "cylinder:120"
+    whole = generated_shape(spec, 17)  # every rank: the reference
+    shape = generated_shape(spec, 17) if mpi.rank == 0 else generated_shape(spec, 17).summary()
+    assert (shape.mask is None) == (mpi.rank != 0)
+    distribute_distances([shape], levels, comm)
+    for level in levels:
+        points = level.node_coordinates()
+        assert np.array_equal(shape.signed_distance(points), whole.signed_distance(points))
+    blocks = mpi.allgather(shape._local.values.size)
+    if mpi.size > 1:
+        assert max(blocks) < whole.mask.size  # no rank holds the whole field
+    release_rasters([shape])
+    assert shape.mask is None and shape.digest() == whole.digest()

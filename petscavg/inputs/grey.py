@@ -43,6 +43,11 @@ class GreyShape(MaskShape):
             raise UserError(f"{self.name}: grey raster {self.grey.shape} and mask "
                             f"{self.mask.shape} differ")
 
+    def summary(self) -> "GreyShape":
+        """The whole shape: every rank segments the grey image on each level."""
+        self.digest()
+        return self
+
     def grey_values(self, points: np.ndarray, spacing: float) -> np.ndarray:
         """Grey values at ``points`` (m, d) of Omega, seen at node spacing ``spacing``.
 

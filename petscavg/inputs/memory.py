@@ -7,8 +7,12 @@ The peak resident memory of one rank is estimated as
 with N = (2^L + 1)^d the nodes of the finest level, n the number of shapes, p the number of
 ranks: B is what Python, PETSc, MPI, numba and the libraries take before the grids exist;
 a_d + b_d n bytes per node are distributed over the ranks (the vectors and matrices of every
-level, the TAO and multigrid work vectors, the per-shape fields); r_d n bytes per node are held
-by every rank (each shape's mask raster at the working resolution, the gathers of V o Phi_i).
+level, the TAO and multigrid work vectors, the per-shape fields); r_d n bytes per node do not
+shrink with the ranks in the fit (the inputs do: rank 0 reads them and every rank keeps only
+the block of each signed distance its nodes need, so this is what the fit could not tell
+from overheads; on 3 cylinders at 65^3 with 2 alternations per level the measured peak was
+2078, 1368/1311 and 824/799/801/782 MiB on 1, 2 and 4 ranks, against estimates of 2298,
+1552 and 1178).
 
 The constants were measured (peak RSS, ``/usr/bin/time -v``) on the generated bars and cylinders
 with Debian's PETSc 3.18 and the descent with the elastic initial Hessian (``-h0 elastic``),

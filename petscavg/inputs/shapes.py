@@ -6,11 +6,17 @@ came from a file, the map back to the file's physical coordinates.  The phase-fi
 asks a shape one question, its signed distance at given points of Omega, so new kinds of input
 slot in by producing a mask.
 
-Not collective: every rank holds the (input-sized) raster and answers for its own points.
+Not collective.  The rank that read the inputs holds the rasters; the others hold a
+:meth:`MaskShape.summary` (the raster left out) until :meth:`MaskShape.set_local` gives each
+rank the block of the signed distance its own nodes need
+(:func:`petscavg.model.phasefields.distribute_distances`), so that no rank keeps a whole
+raster or distance field for the run.
 """
 
 from __future__ import annotations
 
+import copy
+import hashlib
 from dataclasses import dataclass, field
 from typing import Callable, Optional
 
@@ -41,10 +47,15 @@ class MaskShape:
     input_shape: Optional[tuple] = None
     input_affine: Optional[np.ndarray] = None
     _sdf: Optional[np.ndarray] = field(default=None, repr=False)
+    # what remains without the raster: its shape, digest, and this rank's block of distances
+    _raster_shape: tuple = field(default=(), repr=False)
+    _digest: str = field(default="", repr=False)
+    _local: Optional["DistanceBlock"] = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         self.mask = np.ascontiguousarray(self.mask, dtype=bool)
         self.origin = np.asarray(self.origin, dtype=float)
+        self._raster_shape = tuple(self.mask.shape)
         if self.mask.ndim not in (2, 3):
             raise UserError(f"{self.name}: a mask must be 2D or 3D, got {self.mask.ndim}D")
         if self.frame is None:
@@ -57,12 +68,66 @@ class MaskShape:
 
     @property
     def dim(self) -> int:
-        return self.mask.ndim
+        return len(self._raster_shape)
 
     @property
     def volume(self) -> float:
-        """Area (2D) or volume (3D) of the object in Omega units."""
+        """Area (2D) or volume (3D) of the object in Omega units (needs the raster)."""
         return float(self.mask.sum()) * self.spacing**self.dim
+
+    @property
+    def raster_shape(self) -> tuple:
+        """The mask raster's shape (C order), also when this rank does not hold it."""
+        return self._raster_shape
+
+    def digest(self) -> str:
+        """A hash of the mask and its placement (the inputs' part of a checkpoint's
+        fingerprint), kept by :meth:`summary`."""
+        if not self._digest:
+            h = hashlib.sha256(np.ascontiguousarray(self.mask).tobytes())
+            h.update(np.asarray(self.origin, dtype=float).tobytes())
+            h.update(np.float64(self.spacing).tobytes())
+            self._digest = h.hexdigest()
+        return self._digest
+
+    def summary(self) -> "MaskShape":
+        """The shape without its raster (what the ranks that did not read it are sent): name,
+        placement, frame, raster shape and digest."""
+        self.digest()
+        light = copy.copy(self)
+        light.mask = None  # type: ignore[assignment]
+        light._sdf = None
+        return light
+
+    def release(self) -> None:
+        """Drop the raster (and the whole distance field) once every rank has its block."""
+        if self._local is not None:
+            self.digest()
+            self.mask = None  # type: ignore[assignment]
+            self._sdf = None
+
+    def distance_block(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(start, block): the part of the signed-distance raster (C order, ``start`` its
+        first index) that :meth:`signed_distance` reads for points in the box [lo, hi] of
+        Omega (x, y, z order).  Needs the raster."""
+        shape = np.array(self._raster_shape)
+        first = np.floor((np.asarray(lo, float) - self.origin) / self.spacing)[::-1] - 1
+        last = np.ceil((np.asarray(hi, float) - self.origin) / self.spacing)[::-1] + 2
+        start = np.clip(first, 0, shape - 1).astype(int)
+        stop = np.clip(last, start + 1, shape).astype(int)
+        sdf = self._signed_distance_raster()
+        return start, np.ascontiguousarray(sdf[tuple(slice(a, b) for a, b in zip(start, stop))])
+
+    @property
+    def distributed(self) -> bool:
+        """Whether this rank answers from its block of the distances (:meth:`set_local`)."""
+        return self._local is not None
+
+    def set_local(self, start: np.ndarray, block: np.ndarray) -> None:
+        """Answer :meth:`signed_distance` from this block of the distance raster from now on
+        (for points of the box it was cut for); the whole distance field is dropped."""
+        self._local = DistanceBlock(np.asarray(start, dtype=int), block)
+        self._sdf = None
 
     def _signed_distance_raster(self) -> np.ndarray:
         # Distance from each node to the nearest node of the other phase, corrected by half a
@@ -76,15 +141,27 @@ class MaskShape:
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         """Signed distance (negative inside) at ``points`` of shape (m, d), Omega units."""
-        sdf = self._signed_distance_raster()
         idx = (np.asarray(points, dtype=float) - self.origin) / self.spacing  # (m, d) x, y, z
-        shape_xyz = np.array(self.mask.shape[::-1])
+        shape_xyz = np.array(self._raster_shape[::-1])
         clamped = np.clip(idx, 0, shape_xyz - 1)
         coords = clamped[:, ::-1].T  # map_coordinates wants (z, y, x) order
+        if self._local is not None:  # the block of this rank (the same values: exact shift)
+            sdf = self._local.values
+            coords = coords - self._local.start[:, None]
+        else:
+            sdf = self._signed_distance_raster()
         values = ndimage.map_coordinates(sdf, coords, order=1, mode="nearest")
         # beyond the raster: outside, at least as far as the distance to the raster box
         beyond = np.linalg.norm((idx - clamped) * self.spacing, axis=1)
         return np.where(beyond > 0, np.maximum(values, 0) + beyond, values)
+
+
+@dataclass
+class DistanceBlock:
+    """A block of a shape's signed-distance raster: ``values`` from index ``start`` (C order)."""
+
+    start: np.ndarray
+    values: np.ndarray
 
 
 # ---------------------------------------------------------------------------------------------

@@ -42,9 +42,7 @@ def fingerprint(params, shapes) -> str:
     relevant = {k: v for k, v in params.as_dict().items() if k not in NEUTRAL}
     digest.update(json.dumps(relevant, sort_keys=True, default=str).encode())
     for s in shapes:
-        digest.update(np.ascontiguousarray(s.mask).tobytes())
-        digest.update(np.asarray(s.origin, dtype=float).tobytes())
-        digest.update(np.float64(s.spacing).tobytes())
+        digest.update(s.digest().encode())
     return digest.hexdigest()
 
 

@@ -27,7 +27,8 @@ from .deformation import DeformationSolver, initial_hessian
 from ..model.energy import LevelProblem
 from ..grid.level import Level, create_hierarchy
 from ..model.diagnostics import level_fields
-from ..model.phasefields import destroy_all, input_fields
+from ..model.phasefields import (destroy_all, distribute_distances, input_fields,
+                                 release_rasters)
 from ..profiling import event
 from .riesz import RieszMap
 from .phasefield import PhaseFieldSolver
@@ -147,6 +148,7 @@ class Averager:
         prm = self.params
         levels = create_hierarchy(self.comm, self.dim, prm.coarse_level, prm.level)
         self.levels = levels
+        distribute_distances(self.shapes, levels, self.comm)
         V_prev = None
         u_prev: list = []
         t_start = time.perf_counter()
@@ -184,6 +186,7 @@ class Averager:
                     continue
                 V, us, inputs, masks, summary = self._run_level(
                     level, V_prev, u_prev, mid if k == first else None, write)
+                release_rasters(self.shapes)  # the rigid start of the first level read them
                 self.levels_done.append(summary)
                 finest = k == len(levels) - 1
                 if write:
