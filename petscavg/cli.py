@@ -221,9 +221,6 @@ def check_memory(params, n_shapes: int, dim: int, mpi) -> None:
 
     from .inputs.memory import available_mb, describe, estimate_mb
 
-    if dim == 3 and params.h0 == "tangent":
-        raise UserError("-h0 tangent is built for 2D inputs (in 3D one V-cycle of it gave the "
-                        "line searches no descent on the KiTS19 kidneys); use -h0 elastic")
     if dim == 3 and params.level > 9:
         raise UserError(f"-level {params.level}: 3D grids finer than 513^3 exceed PETSc's "
                         "32-bit indices")

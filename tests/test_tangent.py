@@ -15,7 +15,7 @@ from petscavg.kernels.elasticity import cofactor, stress, tangent_model
 from petscavg.kernels.fem import stencil_layout, weighted_stencil
 from petscavg.kernels.tangent import coupled_stencil
 
-from conftest import SHARED_DATA
+from conftest import REPO, SHARED_DATA
 from problems import run_cli
 
 R = S = 2.0
@@ -227,8 +227,27 @@ def test_model_is_partition_independent():
         assert abs(values[0][key] - values[1][key]) <= 1e-9 * abs(values[0][key]), key
 
 
+def test_tangent_model_descends_in_3d_with_a_contracting_smoother(tmp_path):
+    """The cylinders at 17^3 with -h0 tangent: every alternation after the first lowers the
+    energy with nonzero steps.  With the 2D smoothers' damping 0.6 (27/8 * 0.6 > 2: the
+    point-block Jacobi smoother diverges on mass-like modes of the 3D operator) the
+    V-cycle is no longer positive definite, no line search finds a descent, and the level
+    stops as stalled instead of running to -max_it."""
+    base = ["-options_file", os.path.join(REPO, "inputs", "cylinders3d.opts"), "-level", "4",
+            "-coarse_level", "4", "-h0", "tangent", "-figures", "0"]
+    result = run_cli([*base, "-max_it", "12", "-outdir", str(tmp_path / "a")], timeout=300)
+    assert result.returncode == 0, result.stderr
+    history = json.loads((tmp_path / "a" / "summary.json").read_text())["history"]
+    energies = [h["energy"] for h in history]
+    assert all(b < a for a, b in zip(energies, energies[1:])), energies
+    assert all(min(h["steps"]) > 0 for h in history[1:])
+    result = run_cli([*base, "-max_it", "12", "-riesz_mg_levels_ksp_richardson_scale", "0.6",
+                      "-outdir", str(tmp_path / "b")], timeout=300)
+    level = json.loads((tmp_path / "b" / "summary.json").read_text())["levels"][0]
+    assert level["reason"] == "DIVERGED_STALLED" and level["alternations"] < 12, level
+
+
 @pytest.mark.parametrize("args, text", [
-    (["cylinder:180", "cylinder:120", "-h0", "tangent"], "-h0 tangent is built for 2D"),
     (["-h0", "tangent", "-descent", "reduced"], "-descent reduced takes"),
     (["-h0_renew", "0"], "-h0_renew 0: must be at least 1"),
 ])

@@ -49,8 +49,9 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".vtk", ".vtu", ".msh", ".mesh"
 BASE_MB = 250.0
 # bytes per node of the finest level: a_d, b_d (distributed), r_d (on every rank), per d
 PER_NODE = {2: (1800.0, 720.0, 650.0), 3: (3900.0, 900.0, 1060.0)}
-# t_d: bytes per node and shape of the tangent model (-h0 tangent is refused in 3D)
-TANGENT_PER_NODE = {2: 1600.0, 3: 0.0}
+# t_d: bytes per node and shape of the tangent model (3D: 2 KiTS19 kidneys at 33^3 on 2
+# ranks, 645/607 MiB peak against 429/380 with -h0 elastic: 6.3 kB per node and shape)
+TANGENT_PER_NODE = {2: 1600.0, 3: 6500.0}
 
 
 def nodes(level: int, dim: int) -> int:

@@ -372,7 +372,8 @@ class Averager:
                 elif gnorm <= prm.gtol * g_ref and decrease <= prm.ftol:
                     converged, reason = True, "CONVERGED_GRADIENT"
                     break
-                if all(r.iterations == 0 for r in reports) and not decrease > 0:
+                if (change == 0.0 or all(r.iterations == 0 for r in reports)) \
+                        and not decrease > 0:
                     reason = "DIVERGED_STALLED"  # no shape moved and the energy did not fall
                     break
                 if every and it % every == 0 and it < prm.max_it:

@@ -79,6 +79,9 @@ class RieszMap:
             obj.destroy()
 
 
+DAMPING = {2: "0.6", 3: "0.4"}  # the smoothers' Richardson scale (_vcycle)
+
+
 def _vcycle(prefix: str, operator: PETSc.Mat, dm: PETSc.DM, levels: int,
             smoother: str = "jacobi") -> PETSc.KSP:
     """One multigrid V-cycle for ``operator`` on the hierarchy of ``dm``.  Collective.
@@ -87,7 +90,12 @@ def _vcycle(prefix: str, operator: PETSc.Mat, dm: PETSc.DM, levels: int,
     only once PCMG is set up: defaults as options.  Smoothers that do not depend on the
     partition (parallel SOR is block-local, and Chebyshev estimates eigenvalues from a random
     right-hand side), so that the descent directions are the same on any number of ranks:
-    damped (point-block) Jacobi."""
+    damped (point-block) Jacobi.  Its damping keeps the smoother contracting where the
+    operator is mass-like (the Gauss-Newton and rank-one terms of the models): the largest
+    eigenvalue of D^-1 M for the Q1 mass matrix is 9/4 on squares and 27/8 on cubes, so
+    0.6 in 2D and 0.4 in 3D (both 1.35 < 2).  With 0.6 in 3D the smoother diverges on
+    those modes and the V-cycle of the tangent model gave the kidneys' line searches no
+    descent."""
     ksp = PETSc.KSP().create(comm=operator.getComm())
     ksp.setOptionsPrefix(prefix)
     ksp.setOperators(operator)
@@ -99,7 +107,7 @@ def _vcycle(prefix: str, operator: PETSc.Mat, dm: PETSc.DM, levels: int,
     pc.setMGLevels(max(1, levels))
     with solver_defaults(prefix, {"pc_mg_galerkin": "both",
                                   "mg_levels_ksp_type": "richardson",
-                                  "mg_levels_ksp_richardson_scale": "0.6",
+                                  "mg_levels_ksp_richardson_scale": DAMPING[dm.getDim()],
                                   "mg_levels_pc_type": smoother}):
         ksp.setFromOptions()
         ksp.setUp()
@@ -160,25 +168,23 @@ class TangentModel(CoupledModel):
                  scale: float = 1.0, floor: float = 0.1):
         self.level = level
         self.sigma = sigma
-        self._metric = level.dav.createMat()
-        level.add_weighted(self._metric, scale, scale * 0.5 * sigma**2 + floor * stiffness,
-                           dof=level.dim)
-        self._metric.assemble()
-        self.matrix = self._metric.duplicate(copy=True)  # the model goes in at update
+        # the metric's weights, added again at each update (a copy of the assembled metric
+        # would cost as much memory as the model's matrix: 81 entries per node in 3D)
+        self._weights = (scale, scale * 0.5 * sigma**2 + floor * stiffness)
+        self.matrix = level.dav.createMat()
+        level.add_weighted(self.matrix, *self._weights, dof=level.dim)
+        self.matrix.assemble()  # the model goes in at update
         self.ksp = _vcycle(self.prefix, self.matrix, level.dav, level.level - coarsest + 1,
                            smoother="pbjacobi")
 
     def update(self, lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray) -> None:
         """The metric plus the coupled stencil of the model; the V-cycle is set up again on
         the next solve.  Collective."""
-        self._metric.copy(self.matrix, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+        self.matrix.zeroEntries()
+        self.level.add_weighted(self.matrix, *self._weights, dof=self.level.dim)
         self.level.add_coupled_stencil(self.matrix, lo, shape, stencil)
         self.matrix.assemble()
         self.ksp.setOperators(self.matrix)
-
-    def destroy(self) -> None:
-        super().destroy()
-        self._metric.destroy()
 
 
 class _ComponentwiseOperator:
