@@ -10,7 +10,7 @@ from petscavg.solvers.riesz import TangentModel
 problem, lev, _ = small_problem(dim=2, level=5)
 V, u = smooth_scalar(lev), smooth_displacement(lev, 0.3 * lev.h)
 model = TangentModel(lev, 0.05, problem.hessian_model(0)[1])
-model.update(*problem.tangent_stencil(0, u, V))
+model.update(problem.tangent_stencil(0, u, V))
 x = smooth_displacement(lev, 1.0, seed=3)
 y, z = x.duplicate(), x.duplicate()
 model.mult(x, y)

@@ -164,16 +164,34 @@ class LevelProblem:
         of known sign of the Hessian of W (``elasticity.tangent_model``, the whole volume term
         at the Gauss points), plus the Gauss-Newton term of the mismatch, 2 gamma / (n eps)
         (va + vb) grad V grad V^T at Phi(x).  Returns (lo, shape, stencil) for
-        ``Level.add_coupled_stencil``.  Collective (the ghost update of u, the box of V)."""
+        ``Level.add_coupled_stencil``, one per slab of cell layers (along the last axis) of
+        about ``SLAB_NODES`` nodes: the stencil is 3^d d^2 values per node, 1.9 kB in 3D,
+        and a whole box of it would be the peak of a renewal.  Collective when called (the
+        ghost update of u, the box of V); the slabs are then computed as they are taken."""
         lev = self.level
         ug = lev.ghosted(u, dof=lev.dim)
         vbox, blo, bshape = self._box_values(i, ug, V)
         w, _ = self._hessian_weights(i)
+        stiff = self.weights[i] * np.broadcast_to(self.omega[i], w.shape)
         lo, shape = lev.cell_box()
-        stencil = coupled_stencil(ug, lev.corner, lev.x0, lev.xq, lev.N, lev.dN, lev.wq,
-                                  self.weights[i] * self.omega[i], w, vbox, blo, bshape,
-                                  lev.h, lev.n, self.material, lev.cell_index, lo, shape)
-        return lo, shape, stencil
+        per_layer = int(np.prod(lev.cell_shape[:-1]))
+        layers = lev.cell_shape[-1]
+        step = max(1, self.SLAB_NODES // int(np.prod(shape[:-1])))
+
+        def slabs():
+            for first in range(0, layers, step):
+                last = min(first + step, layers)
+                cells = slice(first * per_layer, last * per_layer)
+                slo, sshape = lo.copy(), shape.copy()
+                slo[-1] += first
+                sshape[-1] = last - first + 1
+                yield slo, sshape, coupled_stencil(
+                    ug, lev.corner[cells], lev.x0[cells], lev.xq, lev.N, lev.dN, lev.wq,
+                    stiff[cells], w[cells], vbox, blo, bshape, lev.h, lev.n, self.material,
+                    lev.cell_index[cells], slo, sshape)
+        return slabs()
+
+    SLAB_NODES = 32768  # nodes per slab of the tangent stencil
 
     @property
     def mismatch_factor(self) -> float:

@@ -236,7 +236,7 @@ class DeformationSolver:
         """A few descent steps for shape i from u (updated in place).  Collective."""
         self.current, self.V = i, V
         if self.renew_every and (self._stale[i] or self.descents[i] % self.renew_every == 0):
-            self.h0[i].update(*self.problem.tangent_stencil(i, u, V))
+            self.h0[i].update(self.problem.tangent_stencil(i, u, V))
             self._stale[i] = False
         if not math.isfinite(self.tau[i]):
             self.tau[i] = self._initial_tau(i, u, V)

@@ -9,7 +9,6 @@ operators (the DM is used for the hierarchy only).
 
 from __future__ import annotations
 
-import numpy as np
 from petsc4py import PETSc
 
 from .. import compat
@@ -177,12 +176,14 @@ class TangentModel(CoupledModel):
         self.ksp = _vcycle(self.prefix, self.matrix, level.dav, level.level - coarsest + 1,
                            smoother="pbjacobi")
 
-    def update(self, lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray) -> None:
-        """The metric plus the coupled stencil of the model; the V-cycle is set up again on
-        the next solve.  Collective."""
+    def update(self, parts) -> None:
+        """The metric plus the coupled stencil of the model, given as (lo, shape, stencil)
+        parts over node boxes (``LevelProblem.tangent_stencil``); the V-cycle is set up
+        again on the next solve.  Collective."""
         self.matrix.zeroEntries()
         self.level.add_weighted(self.matrix, *self._weights, dof=self.level.dim)
-        self.level.add_coupled_stencil(self.matrix, lo, shape, stencil)
+        for lo, shape, stencil in parts:
+            self.level.add_coupled_stencil(self.matrix, lo, shape, stencil)
         self.matrix.assemble()
         self.ksp.setOperators(self.matrix)
 
