@@ -195,24 +195,15 @@ class Level:
         stencil[row, o, k, l] couples component k of box node ``row`` with component l of
         its neighbour at offset o.  Not collective (assembly is left to the caller)."""
         d = self.dim
-        rows_all, cols_all = self._stencil_columns(lo, shape)
-        ns = cols_all.shape[1]
-        # in slabs of box nodes: the index and value arrays of one call are 3^d d^2 entries
-        # per node, several times the stencil itself in 3D
-        for start in range(0, rows_all.size, self.SLAB):
-            rows = rows_all[start:start + self.SLAB]
-            cols = cols_all[start:start + self.SLAB]
-            m = rows.size
-            r = (rows[:, None] * d + np.arange(d)).ravel()
-            cc = np.where(cols[:, :, None] >= 0, cols[:, :, None] * d + np.arange(d), -1)
-            cc = np.broadcast_to(cc[:, None], (m, d, ns, d))  # row (node, k): columns (o, l)
-            vals = np.ascontiguousarray(
-                np.asarray(stencil[start:start + m], dtype=float).transpose(0, 2, 1, 3))
-            indptr = np.arange(0, m * d * ns * d + 1, ns * d, dtype=PETSc.IntType)
-            mat.setValuesIJV(indptr, cc.astype(PETSc.IntType).ravel(), vals.ravel(),
-                             addv=PETSc.InsertMode.ADD_VALUES, rowmap=r.astype(PETSc.IntType))
-
-    SLAB = 4096  # box nodes per setValuesIJV call of add_coupled_stencil
+        rows, cols = self._stencil_columns(lo, shape)
+        m, ns = cols.shape
+        r = (rows[:, None] * d + np.arange(d)).ravel()
+        cc = np.where(cols[:, :, None] >= 0, cols[:, :, None] * d + np.arange(d), -1)
+        cc = np.broadcast_to(cc[:, None], (m, d, ns, d))  # row (node, k): columns (o, l)
+        vals = np.ascontiguousarray(np.asarray(stencil, dtype=float).transpose(0, 2, 1, 3))
+        indptr = np.arange(0, m * d * ns * d + 1, ns * d, dtype=PETSc.IntType)
+        mat.setValuesIJV(indptr, cc.astype(PETSc.IntType).ravel(), vals.ravel(),
+                         addv=PETSc.InsertMode.ADD_VALUES, rowmap=r.astype(PETSc.IntType))
 
     def add_weighted(self, mat: PETSc.Mat, mass_weight, stiff_weight, dof: int = 1,
                      block: tuple | None = None) -> None:

@@ -75,11 +75,6 @@ class MaskShape:
         """Area (2D) or volume (3D) of the object in Omega units (needs the raster)."""
         return float(self.mask.sum()) * self.spacing**self.dim
 
-    @property
-    def raster_shape(self) -> tuple:
-        """The mask raster's shape (C order), also when this rank does not hold it."""
-        return self._raster_shape
-
     def digest(self) -> str:
         """A hash of the mask and its placement (the inputs' part of a checkpoint's
         fingerprint), kept by :meth:`summary`."""
@@ -101,7 +96,7 @@ class MaskShape:
 
     def release(self) -> None:
         """Drop the raster (and the whole distance field) once every rank has its block."""
-        if self._local is not None:
+        if self.distributed:
             self.digest()
             self.mask = None  # type: ignore[assignment]
             self._sdf = None

@@ -165,8 +165,9 @@ class LevelProblem:
         at the Gauss points), plus the Gauss-Newton term of the mismatch, 2 gamma / (n eps)
         (va + vb) grad V grad V^T at Phi(x).  Returns (lo, shape, stencil) for
         ``Level.add_coupled_stencil``, one per slab of cell layers (along the last axis) of
-        about ``SLAB_NODES`` nodes: the stencil is 3^d d^2 values per node, 1.9 kB in 3D,
-        and a whole box of it would be the peak of a renewal.  Collective when called (the
+        about ``SLAB_NODES`` nodes: the stencil is 3^d d^2 values per node, 1.9 kB in 3D, and
+        its insertion several times that in index arrays, so a whole box of it would be the
+        peak of a renewal.  Collective when called (the
         ghost update of u, the box of V); the slabs are then computed as they are taken."""
         lev = self.level
         ug = lev.ghosted(u, dof=lev.dim)
@@ -191,7 +192,7 @@ class LevelProblem:
                     lev.cell_index[cells], slo, sshape)
         return slabs()
 
-    SLAB_NODES = 32768  # nodes per slab of the tangent stencil
+    SLAB_NODES = 4096  # nodes per slab of the tangent stencil
 
     @property
     def mismatch_factor(self) -> float:

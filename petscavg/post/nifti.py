@@ -113,26 +113,18 @@ def omega_block(frame: Frame, shape: tuple, affine: np.ndarray) -> tuple[slice, 
     return tuple(slice(int(a), int(max(a, b))) for a, b in zip(lo, hi))
 
 
-def resample(field: np.ndarray, h: float, frame: Frame, shape: tuple, affine: np.ndarray,
-             cval: float = 0.0) -> tuple[tuple, np.ndarray]:
-    """(block, values): ``field`` sampled on the block of the raster that Omega covers
-    (:func:`omega_block`); the rest of the raster is ``cval``."""
-    block = omega_block(frame, shape, affine)
-    values = omega_to_raster(field, h, frame, tuple(b.stop - b.start for b in block), affine,
-                             cval, start=tuple(b.start for b in block))
-    return block, values
-
-
 def on_raster(field: np.ndarray, h: float, frame: Frame, shape: tuple, affine: np.ndarray,
               cval: float = 0.0) -> np.ndarray:
-    """``field`` on the whole raster (float32), computed on Omega's block only."""
-    block, values = resample(field, h, frame, shape, affine, cval)
+    """``field`` on the whole raster (float32), computed on Omega's block only
+    (:func:`omega_block`); the rest of the raster is ``cval``."""
+    block = omega_block(frame, shape, affine)
     out = np.full(tuple(int(s) for s in shape), cval, dtype=np.float32)
-    out[block] = values
+    out[block] = omega_to_raster(field, h, frame, tuple(b.stop - b.start for b in block),
+                                 affine, cval, start=tuple(b.start for b in block))
     return out
 
 
-def input_frame_tasks(result: Result) -> list[int]:
+def raster_inputs(result: Result) -> list[int]:
     """The inputs that have their own raster (each gets ``input_frame_<i>.h5``)."""
     return [i for i in range(result.n_shapes)
             if result.input_shapes[i] is not None and result.input_affines[i] is not None]
@@ -150,9 +142,12 @@ def write_input_frame(result: Result, i: int) -> list[str]:
     fields = {"V": 1.0, "average_mask": 0.0, f"deformed_mask_{i}": 0.0, f"mask_{i}": 0.0}
     shape = tuple(int(s) for s in shape)
     chunks = tuple(min(s, 64) for s in shape)
+    block = omega_block(frame, shape, affine)
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         for name, cval in fields.items():
-            block, values = resample(result[name], result.h, frame, shape, affine, cval)
+            values = omega_to_raster(result[name], result.h, frame,
+                                     tuple(b.stop - b.start for b in block), affine, cval,
+                                     start=tuple(b.start for b in block))
             dset = f.create_dataset(name, shape=shape, dtype=np.float32, chunks=chunks,
                                     fillvalue=cval, compression="gzip", compression_opts=1,
                                     shuffle=True)

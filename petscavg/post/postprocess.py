@@ -67,7 +67,7 @@ def _kind(outdir: str) -> tuple[int, bool, list]:
     with Result(outdir) as result:
         return result.dim, (result.dim == 3 and nifti.is_nifti_source(result.sources[0])
                             and result.input_shapes[0] is not None), \
-            nifti.input_frame_tasks(result)
+            nifti.raster_inputs(result)
 
 
 def _tasks(outdir: str, kind: tuple[int, bool, list], figures: bool, length_range,
