@@ -223,6 +223,7 @@ def test_assembled_elastic_energy_and_gradient(dim, name):
     from problems import smooth_displacement
 
     from petscavg.kernels import assembly
+    from petscavg.kernels.fem import cell_values
 
     material = MATERIALS[name]
     lev = _assembly_level(dim)
@@ -232,15 +233,16 @@ def test_assembled_elastic_energy_and_gradient(dim, name):
         u.destroy()
         rng = np.random.default_rng(5)
         nq = lev.wq.size
-        omega = rng.uniform(0.1, 1.0, size=(lev.num_cells, nq))
-        zeros = np.zeros((lev.num_cells, nq))  # va = vb = 0: no mismatch
+        chi = rng.uniform(0.1, 1.0, size=lev.num_ghost)  # omega = chi (delta = 0)
+        omega = cell_values(chi, lev.corner, lev.N)
+        vn = rng.uniform(0.0, 1.0, size=lev.num_ghost)  # left out: mis = 0
         lo, hi = assembly.target_bounds(ug, lev.corner, lev.x0, lev.xq, lev.N, dim, lev.h,
                                         lev.n)
         shape = hi - lo + 1
         vbox = np.ones(int(np.prod(shape)))
         grad = np.zeros((lev.num_ghost, dim, 2))
         W, F_mis, mindet = assembly.shape_energy(
-            ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, lev.dN, omega, zeros, zeros, vbox,
+            ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, lev.dN, vn, chi, 0.0, 0.0, vbox,
             lo, shape, dim, lev.h, lev.n, material, True, grad)
         # the reference: D Phi at each Gauss point, then W and P point by point
         F = np.einsum("eca,qcb->eqab", ug[lev.corner], lev.dN) + np.eye(dim)
@@ -266,7 +268,7 @@ def test_assembled_elastic_energy_and_gradient(dim, name):
         fold = np.zeros_like(ug)
         fold[:, 0] = -2.0 * lev.node_coordinates()[:, 0]  # serial: ghosted = global order
         W_fold, _, mindet = assembly.shape_energy(
-            fold, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, lev.dN, omega, zeros, zeros,
+            fold, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, lev.dN, vn, chi, 0.0, 0.0,
             vbox, lo, shape, dim, lev.h, lev.n, material, False, np.zeros((1, dim, 2)))
         assert W_fold == np.inf and mindet <= 0
     finally:

@@ -169,6 +169,8 @@ class Level:
             cols[:, o] = ext[sl].ravel()
         return rows, cols
 
+    STENCIL_SLAB_NODES = 1 << 15  # box nodes per call of setValuesIJV in add_stencil
+
     def add_stencil(self, mat: PETSc.Mat, lo: np.ndarray, shape: np.ndarray,
                     stencil: np.ndarray, dof: int = 1, block: tuple | None = None,
                     radius: int = 1) -> None:
@@ -177,17 +179,30 @@ class Level:
         stencil[row, o] couples box node ``row`` with its neighbour at offset o.  With dof > 1
         the same scalar coupling is added to every component (block-diagonal operator), or
         with ``block`` = (k, l) only to component k of the rows and l of the columns.
-        Not collective (assembly is left to the caller).
+        The box goes in by slabs of layers along its last axis of about
+        ``STENCIL_SLAB_NODES`` nodes: the index arrays of one call take several times the
+        stencil's own memory (0.8 kB per node in 3D), which over a whole box would be a
+        run's peak.  Not collective (assembly is left to the caller).
         """
-        rows, cols = self._stencil_columns(lo, shape, radius)
-        m, ns = cols.shape
-        indptr = np.arange(0, m * ns + 1, ns, dtype=PETSc.IntType)
-        vals = np.ascontiguousarray(stencil, dtype=float).ravel()
-        for k, c in ([block] if block is not None else [(c, c) for c in range(dof)]):
-            r = rows * dof + k
-            cc = np.where(cols >= 0, cols * dof + c, -1)
-            mat.setValuesIJV(indptr, cc.ravel().astype(PETSc.IntType), vals,
-                             addv=PETSc.InsertMode.ADD_VALUES, rowmap=r.astype(PETSc.IntType))
+        lo = np.asarray(lo, dtype=np.int64)
+        shape = np.asarray(shape, dtype=np.int64)
+        stencil = np.asarray(stencil, dtype=float)
+        per_layer = int(np.prod(shape[:-1]))
+        step = max(1, self.STENCIL_SLAB_NODES // max(per_layer, 1))
+        for first in range(0, int(shape[-1]), step):
+            last = min(first + step, int(shape[-1]))
+            slo, sshape = lo.copy(), shape.copy()
+            slo[-1] += first
+            sshape[-1] = last - first
+            rows, cols = self._stencil_columns(slo, sshape, radius)
+            m, ns = cols.shape
+            indptr = np.arange(0, m * ns + 1, ns, dtype=PETSc.IntType)
+            vals = np.ascontiguousarray(stencil[first * per_layer:last * per_layer]).ravel()
+            for k, c in ([block] if block is not None else [(c, c) for c in range(dof)]):
+                r = (rows * dof + k).astype(PETSc.IntType)
+                cc = np.where(cols >= 0, cols * dof + c, -1).astype(PETSc.IntType)
+                mat.setValuesIJV(indptr, cc.ravel(), vals, addv=PETSc.InsertMode.ADD_VALUES,
+                                 rowmap=r)
 
     def add_coupled_stencil(self, mat: PETSc.Mat, lo: np.ndarray, shape: np.ndarray,
                             stencil: np.ndarray) -> None:
@@ -216,6 +231,15 @@ class Level:
                                    self.cell_index, lo, shape)
         self.add_stencil(mat, lo, shape, stencil, dof=dof, block=block)
 
+    def weighted_operator(self, mass_weight, stiff_weight, dof: int = 1) -> PETSc.Mat:
+        """The assembled M[m] + K[s] (:meth:`add_weighted`), on every component when
+        dof > 1: one matrix, where a sum of assembled matrices (MatAXPY) would hold two or
+        three of them at once.  Collective."""
+        mat = (self.da if dof == 1 else self.dav).createMat()
+        self.add_weighted(mat, mass_weight, stiff_weight, dof=dof)
+        mat.assemble()
+        return mat
+
     def _element_stencil(self, element: np.ndarray) -> tuple:
         """Stencil of a constant element matrix summed over the owned cells."""
         d = self.dim
@@ -240,6 +264,17 @@ class Level:
         mat.assemble()
         return mat
 
+    def mass_times_one(self) -> PETSc.Vec:
+        """M 1, the integrals of the basis functions, as a new global vector (without
+        assembling M).  Collective."""
+        m, _ = reference_matrices(self.dim)
+        lo, shape, stencil = self._element_stencil(m * self.h**self.dim)
+        vec = self.da.createGlobalVec()
+        vec.setValues(self.box_index(lo, shape).ravel().astype(PETSc.IntType),
+                      stencil.sum(axis=1), addv=PETSc.InsertMode.ADD_VALUES)
+        vec.assemble()
+        return vec
+
     def mass(self) -> PETSc.Mat:
         """Q1 mass matrix M[1] (scalar).  Collective."""
         if self._mass is None:
@@ -253,12 +288,6 @@ class Level:
             _, k = reference_matrices(self.dim)
             self._stiffness = self._assemble_constant(k * self.h ** (self.dim - 2))
         return self._stiffness
-
-    def vector_operator(self, mass_coef: float, stiff_coef: float) -> PETSc.Mat:
-        """mass_coef M + stiff_coef K on each displacement component (dof d).  Collective."""
-        m, k = reference_matrices(self.dim)
-        element = mass_coef * m * self.h**self.dim + stiff_coef * k * self.h ** (self.dim - 2)
-        return self._assemble_constant(element, dof=self.dim)
 
     # -----------------------------------------------------------------------------------------
     # fields

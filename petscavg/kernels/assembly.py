@@ -20,7 +20,9 @@ given).  How the kernels are organised, for speed:
 
 - Per cell, the corner displacements are loaded once (scalars).  Everything the loops over
   the cell's 2^d points touch lives in one scratch buffer B of rows of width Q = 2^d: the
-  quadrature tables (row ``_T_N2 + c`` holds N[:, c], ...), the cell's omega, va, vb, and
+  quadrature tables (row ``_T_N2 + c`` holds N[:, c], ...), the cell's omega, va, vb
+  (interpolated from the nodal v_i and chi_i when the cell is taken: 2 doubles per node
+  and shape stay in memory instead of 3 per point), and
   the per-point results.  Such a loop reads and writes one array at constant offsets, which
   lets LLVM vectorise it across the points (or, for the gradient, across the corners).
 - shape_energy, per cell: (1) Phi, D Phi, W and w omega dW/dF at the points (vectorised);
@@ -156,6 +158,49 @@ _R_VA3 = 110  # va, vb of the cell
 _R_VB3 = 111
 _R_FT3 = 112  # w [v(Phi)^2 va + vb (1 - v(Phi))^2]
 _ROWS3 = 113
+
+
+
+def _point_inputs(Q, T_N, R_OM, R_VA, R_VB):
+    """The kernels' per-point inputs of one cell, computed from nodal fields (nothing per
+    point is stored between calls): the Q1 interpolation of ``fem.cell_values``, with its
+    order of sums, so the values are those of interpolating first and storing."""
+
+    @njit(**_INLINE)
+    def values(B, vn, mis, corner, e):
+        """va = mis (1 - v_i)^2 and vb = mis v_i^2 at the points of cell e (rows R_VA, R_VB)
+        from the ghosted nodal v_i; mis = 0 leaves out the mismatch."""
+        for q in range(Q):
+            B[R_VB * Q + q] = 0.0
+        for c in range(Q):
+            vc = vn[corner[e, c]]
+            for q in range(Q):
+                B[R_VB * Q + q] += B[(T_N + c) * Q + q] * vc
+        for q in range(Q):
+            vq = B[R_VB * Q + q]
+            t = 1.0 - vq
+            B[R_VA * Q + q] = mis * (t * t)
+            B[R_VB * Q + q] = mis * (vq * vq)
+
+    @njit(**_INLINE)
+    def weight(B, cn, delta, corner, e):
+        """omega = (1 - delta) chi_i + delta at the points of cell e (row R_OM) from the
+        ghosted nodal chi_i."""
+        for q in range(Q):
+            B[R_OM * Q + q] = 0.0
+        for c in range(Q):
+            cc = cn[corner[e, c]]
+            for q in range(Q):
+                B[R_OM * Q + q] += B[(T_N + c) * Q + q] * cc
+        a = 1.0 - delta
+        for q in range(Q):
+            B[R_OM * Q + q] = a * B[R_OM * Q + q] + delta
+
+    return values, weight
+
+
+_v_values_2d, _omega_2d = _point_inputs(_Q2, _T_N2, _R_OM2, _R_VA2, _R_VB2)
+_v_values_3d, _omega_3d = _point_inputs(_Q3, _T_N3, _R_OM3, _R_VA3, _R_VB3)
 
 
 @njit(**_OPTS)
@@ -515,7 +560,7 @@ def _mismatch_2d(B, nq, invh):
 
 
 @njit(**_INLINE)
-def _shape_energy_2d(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shape, h, n,
+def _shape_energy_2d(u, corner, x0, xq, wq, N, dN, vn, cn, delta, mis, vbox, lo, shape, h, n,
                      mc, want_grad, grad, density):
     Q = _Q2
     B = _buffer_2d(xq, wq, N, dN)
@@ -528,10 +573,8 @@ def _shape_energy_2d(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shap
     fsum = 0.0
     mindet = np.inf
     for e in range(corner.shape[0]):
-        for q in range(Q):
-            B[_R_OM2 * Q + q] = omega[e, q]
-            B[_R_VA2 * Q + q] = va[e, q]
-            B[_R_VB2 * Q + q] = vb[e, q]
+        _omega_2d(B, cn, delta, corner, e)
+        _v_values_2d(B, vn, mis, corner, e)
         _phase1_2d(B, _corners_2d(u, corner, x0, e), mc, density)
         _locate_2d(B, nq, invh, float(n - 2), float(lo[0]), float(lo[1]), float(sh0))
         for q in range(Q):
@@ -703,7 +746,7 @@ def _mismatch_3d(B, nq, invh):
 
 
 @njit(**_INLINE)
-def _shape_energy_3d(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shape, h, n,
+def _shape_energy_3d(u, corner, x0, xq, wq, N, dN, vn, cn, delta, mis, vbox, lo, shape, h, n,
                      mc, want_grad, grad, density):
     Q = _Q3
     B = _buffer_3d(xq, wq, N, dN)
@@ -717,10 +760,8 @@ def _shape_energy_3d(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shap
     fsum = 0.0
     mindet = np.inf
     for e in range(corner.shape[0]):
-        for q in range(Q):
-            B[_R_OM3 * Q + q] = omega[e, q]
-            B[_R_VA3 * Q + q] = va[e, q]
-            B[_R_VB3 * Q + q] = vb[e, q]
+        _omega_3d(B, cn, delta, corner, e)
+        _v_values_3d(B, vn, mis, corner, e)
         _phase1_3d(B, _corners_3d(u, corner, x0, e), mc, density)
         _locate_3d(B, nq, invh, float(n - 2), float(lo[0]), float(lo[1]), float(lo[2]),
                    float(sx), float(sxy))
@@ -757,48 +798,50 @@ def _shape_energy_3d(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shap
 
 
 @njit(**_OPTS)
-def _shape_energy_2d_simd(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shape, h, n,
+def _shape_energy_2d_simd(u, corner, x0, xq, wq, N, dN, vn, cn, delta, mis, vbox, lo, shape, h, n,
                           mc, want_grad, grad):
-    return _shape_energy_2d(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shape, h,
+    return _shape_energy_2d(u, corner, x0, xq, wq, N, dN, vn, cn, delta, mis, vbox, lo, shape, h,
                             n, mc, want_grad, grad, density_stress_2d_simd)
 
 
 @njit(**_OPTS)
-def _shape_energy_2d_general(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shape, h,
+def _shape_energy_2d_general(u, corner, x0, xq, wq, N, dN, vn, cn, delta, mis, vbox, lo, shape, h,
                              n, mc, want_grad, grad):
-    return _shape_energy_2d(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shape, h,
+    return _shape_energy_2d(u, corner, x0, xq, wq, N, dN, vn, cn, delta, mis, vbox, lo, shape, h,
                             n, mc, want_grad, grad, _density_2d_general)
 
 
 @njit(**_OPTS)
-def _shape_energy_3d_simd(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shape, h, n,
+def _shape_energy_3d_simd(u, corner, x0, xq, wq, N, dN, vn, cn, delta, mis, vbox, lo, shape, h, n,
                           mc, want_grad, grad):
-    return _shape_energy_3d(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shape, h,
+    return _shape_energy_3d(u, corner, x0, xq, wq, N, dN, vn, cn, delta, mis, vbox, lo, shape, h,
                             n, mc, want_grad, grad, _density_3d_simd)
 
 
 @njit(**_OPTS)
-def _shape_energy_3d_simd_a2(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shape, h,
+def _shape_energy_3d_simd_a2(u, corner, x0, xq, wq, N, dN, vn, cn, delta, mis, vbox, lo, shape, h,
                              n, mc, want_grad, grad):
-    return _shape_energy_3d(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shape, h,
+    return _shape_energy_3d(u, corner, x0, xq, wq, N, dN, vn, cn, delta, mis, vbox, lo, shape, h,
                             n, mc, want_grad, grad, _density_3d_simd_a2)
 
 
 @njit(**_OPTS)
-def _shape_energy_3d_general(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shape, h,
+def _shape_energy_3d_general(u, corner, x0, xq, wq, N, dN, vn, cn, delta, mis, vbox, lo, shape, h,
                              n, mc, want_grad, grad):
-    return _shape_energy_3d(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shape, h,
+    return _shape_energy_3d(u, corner, x0, xq, wq, N, dN, vn, cn, delta, mis, vbox, lo, shape, h,
                             n, mc, want_grad, grad, _density_3d_general)
 
 
-def shape_energy(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shape,
+def shape_energy(u, corner, x0, xq, wq, N, dN, vn, cn, delta, mis, vbox, lo, shape,
                  dim, h, n, params, want_grad, grad):
     """Elastic and mismatch energy of one shape on the owned cells, and their gradients.
 
     Returns (W, F, min det) with
         W = sum_q wq omega_q W(D Phi(x_q)),
-        F = sum_q wq [ v(Phi_q)^2 va_q + vb_q (1 - v(Phi_q))^2 ]   (va = (1-v_i)^2, vb = v_i^2)
-    (the factor 1/eps is applied by the caller).  If want_grad, adds dW/du to grad[:, :, 0]
+        F = mis sum_q wq [ v(Phi_q)^2 va_q + vb_q (1 - v(Phi_q))^2 ]
+    with va = (1 - v_i)^2, vb = v_i^2 and omega = (1 - delta) chi_i + delta at the points,
+    interpolated in each cell from the ghosted nodal v_i (``vn``) and chi_i (``cn``); mis = 1,
+    or 0 for the elastic part alone (the factor 1/eps is applied by the caller).  If want_grad, adds dW/du to grad[:, :, 0]
     and dF/du to grad[:, :, 1] (grad has shape (n_ghost, d, 2)).
     """
     _check(dim, corner, xq, N)
@@ -810,7 +853,7 @@ def shape_energy(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shape,
         kernel = _shape_energy_3d_general
     else:
         kernel = _shape_energy_3d_simd_a2 if mc[1] != 0.0 else _shape_energy_3d_simd
-    return kernel(u, corner, x0, xq, wq, N, dN, omega, va, vb, vbox, lo, shape, h, n, mc,
+    return kernel(u, corner, x0, xq, wq, N, dN, vn, cn, delta, mis, vbox, lo, shape, h, n, mc,
                   bool(want_grad), grad)
 
 
@@ -840,7 +883,7 @@ def _deformed_3d(B, ul):
 
 
 @njit(**_OPTS)
-def _mismatch_system_2d(u, corner, x0, xq, wq, N, va, vb, lo, shape, h, n, scale, stencil,
+def _mismatch_system_2d(u, corner, x0, xq, wq, N, vn, lo, shape, h, n, scale, stencil,
                         rhs):
     Q = _Q2
     B = _point_tables_2d(xq, N)
@@ -850,6 +893,7 @@ def _mismatch_system_2d(u, corner, x0, xq, wq, N, va, vb, lo, shape, h, n, scale
     sh0 = shape[0]
     for e in range(corner.shape[0]):
         _deformed_2d(B, _corners_2d(u, corner, x0, e))
+        _v_values_2d(B, vn, 1.0, corner, e)
         for q in range(Q):
             px = B[_R_PHI2 * Q + q]
             py = B[(_R_PHI2 + 1) * Q + q]
@@ -858,8 +902,10 @@ def _mismatch_system_2d(u, corner, x0, xq, wq, N, va, vb, lo, shape, h, n, scale
             tx, xx = _cell_coord(px, invh, nm2)
             ty, yy = _cell_coord(py, invh, nm2)
             w = wq[q] * scale
-            d_q = w * (va[e, q] + vb[e, q])
-            wb = w * vb[e, q]
+            va = B[_R_VA2 * Q + q]
+            vb = B[_R_VB2 * Q + q]
+            d_q = w * (va + vb)
+            wb = w * vb
             bx0 = 1.0 - xx
             by0 = 1.0 - yy
             n0 = bx0 * by0
@@ -917,7 +963,7 @@ def _stencil_row_3d(stencil, rhs, ra, a, wb, d_q, na, n0, n1, n2, n3, n4, n5, n6
 
 
 @njit(**_OPTS)
-def _mismatch_system_3d(u, corner, x0, xq, wq, N, va, vb, lo, shape, h, n, scale, stencil,
+def _mismatch_system_3d(u, corner, x0, xq, wq, N, vn, lo, shape, h, n, scale, stencil,
                         rhs):
     Q = _Q3
     B = _point_tables_3d(xq, N)
@@ -928,6 +974,7 @@ def _mismatch_system_3d(u, corner, x0, xq, wq, N, va, vb, lo, shape, h, n, scale
     sxy = shape[0] * shape[1]
     for e in range(corner.shape[0]):
         _deformed_3d(B, _corners_3d(u, corner, x0, e))
+        _v_values_3d(B, vn, 1.0, corner, e)
         for q in range(Q):
             px = B[_R_PHI3 * Q + q]
             py = B[(_R_PHI3 + 1) * Q + q]
@@ -938,8 +985,10 @@ def _mismatch_system_3d(u, corner, x0, xq, wq, N, va, vb, lo, shape, h, n, scale
             ty, yy = _cell_coord(py, invh, nm2)
             tz, zz = _cell_coord(pz, invh, nm2)
             w = wq[q] * scale
-            d_q = w * (va[e, q] + vb[e, q])
-            wb = w * vb[e, q]
+            va = B[_R_VA3 * Q + q]
+            vb = B[_R_VB3 * Q + q]
+            d_q = w * (va + vb)
+            wb = w * vb
             bx0 = 1.0 - xx
             by0 = 1.0 - yy
             bz0 = 1.0 - zz
@@ -969,14 +1018,15 @@ def _mismatch_system_3d(u, corner, x0, xq, wq, N, va, vb, lo, shape, h, n, scale
                             n4, n5, n6, n7)
 
 
-def mismatch_system(u, corner, x0, xq, wq, N, va, vb, lo, shape, dim, h, n, scale,
+def mismatch_system(u, corner, x0, xq, wq, N, vn, lo, shape, dim, h, n, scale,
                     stencil, rhs):
     """Add scale * P^T D P (as a 3^d stencil per box node) and scale * P^T (w vb) to rhs.
 
-    P interpolates v's nodes at the deformed Gauss points, D = diag(w (va + vb)); rows and
+    P interpolates v's nodes at the deformed Gauss points, D = diag(w (va + vb)) with va, vb
+    from the ghosted nodal v_i (``vn``) as in :func:`shape_energy`; rows and
     columns are box nodes; stencil[row, o] couples row with its neighbour at offset o
     (o = sum_k (off_k + 1) 3^k).  Points outside Omega do not depend on v.
     """
     _check(dim, corner, xq, N)
     kernel = _mismatch_system_2d if dim == 2 else _mismatch_system_3d
-    kernel(u, corner, x0, xq, wq, N, va, vb, lo, shape, h, n, float(scale), stencil, rhs)
+    kernel(u, corner, x0, xq, wq, N, vn, lo, shape, h, n, float(scale), stencil, rhs)

@@ -93,34 +93,25 @@ class LevelProblem:
                                 params.p, params.q, params.r, params.s)
         self._corner_weight = CORNER_SHARE * params.a3 * level.h**level.dim / 2**level.dim
         self.weights = np.asarray(params.weights_for(self.n_shapes))
-        self.va, self.vb, self.omega, self.edge2, self.omega_nodes = [], [], [], [], []
-        self._zero_q = np.zeros((level.num_cells, level.wq.size)) if self.c1 else None
-        self._input_fields = input_fields  # owned by the caller, alive with the level
+        # per shape only nodal fields (ghosted): v_i, chi_i and omega_i; the kernels
+        # interpolate them at the points of each cell they take
+        self.delta = 1.0 if params.homogeneous else params.delta
+        self.v_nodes, self.chi_nodes, self.omega_nodes = [], [], []
         for v_i, chi_i in zip(input_fields, mask_fields):
-            vg = level.ghosted(v_i)
-            vq = cell_values(vg, level.corner, level.N)
-            self.edge2.append(gradient_norm2(vg, level.corner, level.dN))
-            self.va.append((1.0 - vq) ** 2)
-            self.vb.append(vq**2)
-            if params.homogeneous:
-                self.omega.append(np.ones_like(vq))
-                self.omega_nodes.append(np.ones(level.num_ghost))
-            else:
-                cg = level.ghosted(chi_i)
-                cq = cell_values(cg, level.corner, level.N)
-                self.omega.append((1.0 - params.delta) * cq + params.delta)
-                self.omega_nodes.append((1.0 - params.delta) * cg + params.delta)
+            self.v_nodes.append(level.ghosted(v_i))
+            cg = np.ones(level.num_ghost) if params.homogeneous else level.ghosted(chi_i)
+            self.chi_nodes.append(cg)
+            self.omega_nodes.append((1.0 - self.delta) * cg + self.delta)
         self.gathers = [BoxGather(level) for _ in range(self.n_shapes)]
         self._memo: list = [None] * self.n_shapes  # [u, V, terms, gradient or None]
         self.evaluations = 0  # of one shape's energy (computed, not remembered)
-        mu, eps = params.mu, self.eps
-        self.length_matrix = level.stiffness().copy()
-        self.length_matrix.scale(mu * eps)
-        self.length_matrix.axpy(mu / (4.0 * eps), level.mass())
+        # L[V] = V^T (eps K + M / (4 eps)) V - (2 V - 1)^T M 1 / (4 eps): the length's
+        # matrix and M 1 are all it needs (no mass or stiffness matrix of its own)
+        eps = self.eps
+        self.length_matrix = level.weighted_operator(1.0 / (4.0 * eps), eps)
         self._ones = level.da.createGlobalVec()
         self._ones.set(1.0)
-        self._m1 = level.da.createGlobalVec()
-        level.mass().mult(self._ones, self._m1)
+        self._m1 = level.mass_times_one()
 
     def stretch_modulus(self) -> float:
         """d^2/dt^2 W(I + t e1 e1^T) at t = 0: the stiffness of W at the identity under a
@@ -138,13 +129,28 @@ class LevelProblem:
         2 gamma / (n eps) (va + vb) |grad v_i|^2 (grad v o Phi_i is close to grad v_i where
         the shapes match)."""
         w, stiff = self._hessian_weights(i)
-        return w * self.edge2[i], stiff
+        lev = self.level
+        return w * gradient_norm2(self.v_nodes[i], lev.corner, lev.dN), stiff
 
     def _hessian_weights(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """The Gauss-Newton weight 2 gamma / (n eps) (va + vb) of the mismatch and the elastic
         stiffness lambda_i c omega_i, at the Gauss points."""
-        w = (2.0 * self.mismatch_factor / self.eps) * (self.va[i] + self.vb[i])
-        return w, self.weights[i] * self.stretch_modulus() * self.omega[i]
+        va, vb = self._point_v(i)
+        w = (2.0 * self.mismatch_factor / self.eps) * (va + vb)
+        return w, self.weights[i] * self.stretch_modulus() * self._point_omega(i)
+
+    def _point_v(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """va = (1 - v_i)^2 and vb = v_i^2 at the Gauss points (ncell, nq), computed when
+        asked (the kernels compute their own)."""
+        lev = self.level
+        vq = cell_values(self.v_nodes[i], lev.corner, lev.N)
+        return (1.0 - vq) ** 2, vq**2
+
+    def _point_omega(self, i: int) -> np.ndarray:
+        """omega_i = (1 - delta) chi_i + delta at the Gauss points (ncell, nq)."""
+        lev = self.level
+        return (1.0 - self.delta) * cell_values(self.chi_nodes[i], lev.corner, lev.N) \
+            + self.delta
 
     def hessian_tensor_model(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The model of :meth:`hessian_model` with the Gauss-Newton term of the mismatch as
@@ -153,8 +159,7 @@ class LevelProblem:
         along them is not.  Returns (w, g, stiffness) at the Gauss points: w (ncell, nq),
         g = grad v_i (ncell, nq, d) and the elastic stiffness (ncell, nq)."""
         lev = self.level
-        vg = lev.ghosted(self._input_fields[i])
-        g = np.einsum("ec,qck->eqk", vg[lev.corner], lev.dN)
+        g = np.einsum("ec,qck->eqk", self.v_nodes[i][lev.corner], lev.dN)
         w, stiff = self._hessian_weights(i)
         return w, g, stiff
 
@@ -173,7 +178,7 @@ class LevelProblem:
         ug = lev.ghosted(u, dof=lev.dim)
         vbox, blo, bshape = self._box_values(i, ug, V)
         w, _ = self._hessian_weights(i)
-        stiff = self.weights[i] * np.broadcast_to(self.omega[i], w.shape)
+        stiff = self.weights[i] * self._point_omega(i)
         lo, shape = lev.cell_box()
         per_layer = int(np.prod(lev.cell_shape[:-1]))
         layers = lev.cell_shape[-1]
@@ -252,15 +257,16 @@ class LevelProblem:
         want = grad is not None
         g = np.zeros((lev.num_ghost, lev.dim, 2)) if want else np.zeros((1, lev.dim, 2))
         t0 = time.perf_counter()
-        # with the C1 composition the Q1 kernel gives the elastic part alone (va = vb = 0)
-        va, vb = (self._zero_q, self._zero_q) if self.c1 else (self.va[i], self.vb[i])
+        # with the C1 composition the Q1 kernel gives the elastic part alone (mis = 0)
         w, f, mindet = assembly.shape_energy(
-            ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, lev.dN, self.omega[i],
-            va, vb, vbox, lo, shape, lev.dim, lev.h, lev.n, self._gauss_material, want, g)
+            ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, lev.dN, self.v_nodes[i],
+            self.chi_nodes[i], self.delta, 0.0 if self.c1 else 1.0, vbox, lo, shape, lev.dim,
+            lev.h, lev.n, self._gauss_material, want, g)
         if self.c1:
             gm = np.zeros((lev.num_ghost, lev.dim)) if want else np.zeros((1, lev.dim))
-            f = smooth.mismatch_2d(ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, self.va[i],
-                                   self.vb[i], vbox, lo, shape, lev.h, lev.n, want, gm)
+            va, vb = self._point_v(i)
+            f = smooth.mismatch_2d(ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, va, vb,
+                                   vbox, lo, shape, lev.h, lev.n, want, gm)
             if want:
                 g[:, :, 1] += gm
         gc = np.zeros((lev.num_ghost, lev.dim)) if want else np.zeros((1, lev.dim))
@@ -293,9 +299,9 @@ class LevelProblem:
         stats.calls += 1
         stats.points += points
         stats.seconds += seconds
-        # compulsory traffic: u, the per-point inputs (omega, va, vb), corner table, gradient
-        traffic = ug.nbytes + 3 * 8 * points + lev.corner.nbytes + (g.nbytes if g is not None
-                                                                    else 0)
+        # compulsory traffic: u, the nodal inputs (v_i, chi_i), corner table, gradient
+        traffic = ug.nbytes + 2 * 8 * lev.num_ghost + lev.corner.nbytes + (
+            g.nbytes if g is not None else 0)
         stats.bytes += traffic
         per = stats.per_level.setdefault(lev.level, [0, 0, 0.0])
         per[0] += 1
@@ -304,16 +310,10 @@ class LevelProblem:
 
     def length(self, V: PETSc.Vec) -> float:
         """L[V] (without the factor mu).  Collective."""
-        lev, eps = self.level, self.eps
-        kv = V.duplicate()
-        lev.stiffness().mult(V, kv)
-        dv = V.copy()
-        dv.axpy(-1.0, self._ones)
-        mv = V.duplicate()
-        lev.mass().mult(dv, mv)
-        value = eps * V.dot(kv) + mv.dot(dv) / (4.0 * eps)
-        for vec in (kv, dv, mv):
-            vec.destroy()
+        av = V.duplicate()
+        self.length_matrix.mult(V, av)
+        value = V.dot(av) + (self._m1.sum() - 2.0 * V.dot(self._m1)) / (4.0 * self.eps)
+        av.destroy()
         return float(value)
 
     def objective(self, i: int, terms: ShapeEnergy) -> float:
@@ -355,9 +355,11 @@ class LevelProblem:
         # terms below only add into existing entries
         if self.c1:
             A.zeroEntries()
-            A.axpy(1.0, self.length_matrix, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+            A.axpy(self.params.mu, self.length_matrix,
+                   structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
         else:
             self.length_matrix.copy(A, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+            A.scale(self.params.mu)
         b.set(0.0)
         scale = self.mismatch_factor / self.eps
         radius = 2 if self.c1 else 1
@@ -370,11 +372,12 @@ class LevelProblem:
             stencil = np.zeros((int(np.prod(shape)), (2 * radius + 1)**d))
             rhs = np.zeros(int(np.prod(shape)))
             if self.c1:
-                smooth.system_2d(ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, self.va[i],
-                                 self.vb[i], lo, shape, lev.h, lev.n, scale, stencil, rhs)
+                va, vb = self._point_v(i)
+                smooth.system_2d(ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, va, vb, lo,
+                                 shape, lev.h, lev.n, scale, stencil, rhs)
             else:
                 assembly.mismatch_system(ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N,
-                                         self.va[i], self.vb[i], lo, shape, d, lev.h, lev.n,
+                                         self.v_nodes[i], lo, shape, d, lev.h, lev.n,
                                          scale, stencil, rhs)
             lev.add_stencil(A, lo, shape, stencil, radius=radius)
             rows = lev.box_index(lo, shape).ravel().astype(PETSc.IntType)

@@ -31,16 +31,12 @@ class RieszMap:
                  model: tuple | None = None):
         self.level = level
         self.sigma = sigma
-        self.scalar = level.mass().copy()
-        self.scalar.axpy(0.5 * sigma**2, level.stiffness())
-        if model is not None:
+        if model is None:
+            self.scalar = level.weighted_operator(1.0, 0.5 * sigma**2)
+        else:
             # scale R + M[m] + K[s]: the metric plus a model (m, s) of the energy's Hessian
-            self.scalar.scale(scale)
-            weighted = level.da.createMat()
-            level.add_weighted(weighted, *model)
-            weighted.assemble()
-            self.scalar.axpy(1.0, weighted)
-            weighted.destroy()
+            m, s = model
+            self.scalar = level.weighted_operator(scale + m, scale * 0.5 * sigma**2 + s)
         self.ksp = _vcycle(self.prefix, self.scalar, level.da, level.level - coarsest + 1)
         self._in = level.da.createGlobalVec()
         self._out = level.da.createGlobalVec()
