@@ -113,10 +113,19 @@ def _read_on_root(params, comm) -> list:
 
 
 def performance(mpi, params, n_shapes: int, dim: int) -> dict:
-    """Peak memory per rank (and the estimate made before the run), kernel throughput and
-    (with -bench) the triad bandwidth."""
+    """Peak memory per rank (and the estimate made before the run), kernel throughput and,
+    for the finest level's energy-and-gradient kernel, its flops per Gauss point (counted,
+    ``output.performance.KERNEL_FLOPS``), GFLOP/s, GB/s and flops per byte.  With -bench
+    also, measured on every rank, the triad bandwidth and the FMA peak of one core, and the
+    kernel's fractions of both and the bound that applies (the larger fraction: the
+    roofline).  The finest level's GFLOP/s count every call as one with the gradient (the
+    descents' calls are; the few energy-only ones, such as the fold checks at the start of a
+    level, make it a slight upper bound) and its bytes are the estimate's bytes per point
+    over all levels (exact with one level).  Scalars over ranks are means of the per-rank
+    figures (one core each).  Collective."""
     from .inputs.memory import estimate_mb
-    from .output.performance import peak_memory_mb, triad_bandwidth
+    from .output.performance import (cpu_simd_flags, fma_peak, kernel_flops_per_point,
+                                     mean_of, peak_memory_mb, roofline, triad_bandwidth)
     from .model.energy import KERNEL_STATS as k
 
     perf = {
@@ -131,8 +140,41 @@ def performance(mpi, params, n_shapes: int, dim: int) -> dict:
         "kernel_per_level": {str(lv): {"calls": c, "points": p, "ns_per_point": 1e9 * s / max(p, 1)}
                              for lv, (c, p, s) in k.per_level.items()},
     }
+    flops = kernel_flops_per_point(dim, params)
+    finest = max(mpi.allgather(max(k.per_level, default=-1)))
+    _, points, seconds = k.per_level.get(finest, (0, 0, 0.0))
+    nbytes = k.bytes * points / max(k.points, 1)
+    perf.update({
+        "kernel_flops_per_point": flops,
+        "kernel_flops_per_point_energy_only": kernel_flops_per_point(dim, params, False),
+        "kernel_finest_level": finest,
+        "kernel_finest_bytes_per_point": mean_of(mpi.allgather(nbytes / points if points
+                                                               else None)),
+    })
+    if flops is not None and perf["kernel_finest_bytes_per_point"]:
+        perf["kernel_finest_flop_per_byte"] = flops / perf["kernel_finest_bytes_per_point"]
+    peak = triad = 0.0
     if params.bench:
-        perf["triad_gb_per_s_per_rank"] = mpi.allgather(triad_bandwidth())
+        triad, peak = triad_bandwidth(), fma_peak()
+        perf["triad_gb_per_s_per_rank"] = mpi.allgather(triad)
+        perf["fma_peak_gflop_per_s_per_rank"] = mpi.allgather(peak)
+        perf["cpu_simd_flags"] = cpu_simd_flags()
+        perf["machine_balance_flop_per_byte"] = mean_of(mpi.allgather(peak / triad))
+    if flops is None:
+        return perf
+    rates = mpi.allgather(roofline(flops * points, nbytes, seconds, peak, triad)
+                          if seconds > 0 else None)
+    keys = ("gflop_per_s", "gb_per_s") + (("fraction_of_peak", "fraction_of_triad")
+                                           if params.bench else ())
+    for key in keys:
+        per_rank = [None if r is None else r[key] for r in rates]
+        perf[f"kernel_finest_{key}_per_rank"] = per_rank
+        perf[f"kernel_finest_{key}"] = mean_of(per_rank)
+    if params.bench and perf["kernel_finest_fraction_of_peak"] is not None:
+        f_peak = perf["kernel_finest_fraction_of_peak"]
+        f_triad = perf["kernel_finest_fraction_of_triad"]
+        perf["kernel_bound"] = "flop" if not f_triad > f_peak else "memory"
+        perf["kernel_fraction_of_bound"] = max(f_peak, f_triad)
     return perf
 
 
