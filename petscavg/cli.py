@@ -70,6 +70,7 @@ def load_shapes(params, comm) -> list:
 def _read_on_root(params, comm) -> list:
     """The shapes on rank 0 ([] elsewhere), their errors agreed on.  Collective."""
     from .inputs.shapes import GENERATORS, generated_shape
+    from .options import DEFAULT_LEVEL
 
     shapes, error = [], None
     if comm.rank != 0:
@@ -77,7 +78,7 @@ def _read_on_root(params, comm) -> list:
         return shapes
     try:
         specs = params.shape_list()
-        resolution = params.resolution or 2**params.level + 1
+        resolution = params.resolution or 2**(params.level or DEFAULT_LEVEL[2]) + 1
         generated = [s for s in specs if s.partition(":")[0] in GENERATORS]
         files = [s for s in specs if s.partition(":")[0] not in GENERATORS]
         if generated and files:
@@ -376,6 +377,7 @@ def prepare(files: list[str], problems: list[str], mpi):
     set_quiet(params.quiet and mpi.rank == 0)
     n_shapes, dim = collectively(mpi, count_and_dimension, params)
     if dim is not None:
+        params.resolve_level(dim)
         check_memory(params, n_shapes, dim, mpi)
     removed = prepare_outdir(params, mpi)
     if mpi.rank == 0:
@@ -385,6 +387,7 @@ def prepare(files: list[str], problems: list[str], mpi):
                      f"earlier run from {params.outdir}")
     shapes = load_shapes(params, mpi)
     if shapes[0].dim != dim:
+        params.resolve_level(shapes[0].dim)
         check_memory(params, len(shapes), shapes[0].dim, mpi)
     return params, shapes, unverified
 

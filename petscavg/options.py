@@ -21,6 +21,8 @@ if TYPE_CHECKING:  # imported where used: the table is read before PETSc starts 
     from .solvers.segmentation import SegmentationParameters
 
 DEFAULT_SHAPES = "bar:180,bar:118"
+# the finest level of -level 0, by the inputs' dimension
+DEFAULT_LEVEL = {2: 8, 3: 6}
 
 # name, type, default, help.  The table is the documentation (``-help`` prints it).
 OPTIONS = [
@@ -28,7 +30,8 @@ OPTIONS = [
      "comma list of inputs: files or generated shapes bar:ANGLE (2D), cylinder:ANGLE (3D)"),
     ("outdir", str, "", "output directory (default ./petscavg-output/<case>)"),
     ("case", str, "", "name of the run (default: the options file's name, or bars2d)"),
-    ("level", int, 8, "finest level L: grid of 2^L + 1 nodes per direction"),
+    ("level", int, 0, "finest level L: grid of 2^L + 1 nodes per direction (0: 8 in 2D, "
+     "6 in 3D)"),
     ("coarse_level", int, 5, "coarsest level l0 of the multilevel scheme"),
     ("gamma", float, 1e7, "weight of the mismatch F (gamma)"),
     ("mu", float, 1e-2, "weight of the length L of the average (mu > 0)"),
@@ -207,11 +210,20 @@ class Parameters:
     def as_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
+    def resolve_level(self, dim: int) -> None:
+        """-level 0 (the default) becomes the finest level for inputs of dimension dim:
+        ``DEFAULT_LEVEL`` (257^2 in 2D; 65^3 in 3D, where 257^3 needs about 90 GB for two
+        shapes on one rank, ``inputs.memory``), and not below -coarse_level."""
+        if self.level == 0:
+            self.level = max(DEFAULT_LEVEL[dim], self.coarse_level)
+
     def validate(self) -> None:
         """Raise UserError for values that make no sense."""
         if self.coarse_level < 2:
             raise UserError(f"-coarse_level {self.coarse_level}: must be at least 2")
-        if self.level < self.coarse_level:
+        if self.level < 0:
+            raise UserError(f"-level {self.level}: must be positive (or 0: by dimension)")
+        if self.level and self.level < self.coarse_level:
             raise UserError(f"-level {self.level} is below -coarse_level {self.coarse_level}")
         positive = {"gamma": self.gamma, "mu": self.mu, "eps_factor": self.eps_factor,
                     "sigma": self.sigma}

@@ -518,17 +518,20 @@ def test_a_failed_runs_log_does_not_block_the_next(tmp_path):
 
 
 def test_memory_estimate_reproduces_the_calibration():
-    """Measured peak RSS (MB, 2 shapes) of the calibration runs; the estimate lies above
-    each, by less than a quarter."""
+    """Measured peak RSS (MB, largest rank) of the calibration runs; the estimate lies above
+    each, by less than a quarter (the 4 ranks' point: by less than 40 %)."""
     from petscavg.inputs.memory import estimate_mb
 
-    measured = {(2, 7, 1): 296, (2, 8, 1): 482, (2, 8, 2): 396, (2, 9, 1): 1193,
-                (3, 4, 1): 269, (3, 5, 1): 475, (3, 5, 2): 388, (3, 6, 1): 2032}
-    for (dim, level, ranks), mb in measured.items():
-        estimate = estimate_mb(level, dim, 2, ranks)
-        assert mb <= estimate <= 1.25 * mb, (dim, level, ranks, estimate, mb)
-    assert 333 <= estimate_mb(7, 2, 4, 1) <= 1.25 * 333  # 4 shapes
-    assert 595 <= estimate_mb(5, 3, 4, 1) <= 1.25 * 595
+    # (dim, level, ranks, shapes): MB
+    measured = {(2, 7, 1, 2): 296, (2, 8, 1, 2): 482, (2, 8, 2, 2): 396, (2, 9, 1, 2): 1193,
+                (2, 7, 1, 4): 333,
+                (3, 6, 1, 1): 1138, (3, 6, 1, 3): 1968, (3, 6, 1, 5): 2767,
+                (3, 6, 2, 3): 1406, (3, 6, 2, 5): 1923, (3, 7, 1, 3): 13882,
+                (3, 7, 2, 3): 9296}
+    for (dim, level, ranks, shapes), mb in measured.items():
+        estimate = estimate_mb(level, dim, shapes, ranks)
+        assert mb <= estimate <= 1.25 * mb, (dim, level, ranks, shapes, estimate, mb)
+    assert 845 <= estimate_mb(6, 3, 3, 4) <= 1.4 * 845
     assert estimate_mb(8, 2, 4, 1) > estimate_mb(8, 2, 2, 1) > estimate_mb(8, 2, 2, 2)
 
 
@@ -556,3 +559,18 @@ def test_level_14_refused_before_any_work(tmp_path, ranks):
     result = run_cli(["-level", "14", "-outdir", str(out)], ranks=ranks, timeout=120)
     _refused(result, "-level 14: the run needs about", "GB", "-memory_check 0")
     assert not out.exists()
+
+
+def test_level_by_dimension():
+    """-level 0 (the default) is 8 in 2D and 6 in 3D, never below -coarse_level; a given
+    -level stays."""
+    from petscavg.options import Parameters
+
+    for dim, coarse, want in ((2, 4, 8), (3, 4, 6), (3, 7, 7)):
+        params = Parameters(coarse_level=coarse)
+        params.validate()
+        params.resolve_level(dim)
+        assert params.level == want
+    params = Parameters(level=5, coarse_level=3)
+    params.resolve_level(3)
+    assert params.level == 5

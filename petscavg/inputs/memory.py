@@ -14,6 +14,15 @@ from overheads; on 3 cylinders at 65^3 with 2 alternations per level the measure
 2078, 1368/1311 and 824/799/801/782 MiB on 1, 2 and 4 ranks, against estimates of 2298,
 1552 and 1178).
 
+The 3D constants were fitted again (least squares, then rounded up) once the kernels took
+their inputs as nodal fields and the models were assembled in one pass: cylinders with
+``-max_it 2`` or 3 on one level, peak MiB per rank (largest rank) at 65^3 with 1, 3 and 5
+shapes on 1 rank 1138, 1968, 2767, with 3 and 5 shapes on 2 ranks 1406, 1923, with 3 on 4
+ranks 845; at 129^3 with 3 shapes on 1 and 2 ranks 13882 and 9296.  The fit gave
+a, b, r = 2083, 821, 705 (within 5 % of every point but the 4 ranks', 30 % above it).  The
+2D constants are those of the earlier fit (an estimate above what the leaner kernels
+need).
+
 The constants were measured (peak RSS, ``/usr/bin/time -v``) on the generated bars and cylinders
 with Debian's PETSc 3.18 and the descent with the elastic initial Hessian (``-h0 elastic``),
 ``-max_it 3 -figures 0`` (more alternations do not raise the peak): 2D levels 7, 8 and 9 with 2
@@ -48,7 +57,7 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".vtk", ".vtu", ".msh", ".mesh"
 # B (MB)
 BASE_MB = 250.0
 # bytes per node of the finest level: a_d, b_d (distributed), r_d (on every rank), per d
-PER_NODE = {2: (1800.0, 720.0, 650.0), 3: (3900.0, 900.0, 1060.0)}
+PER_NODE = {2: (1800.0, 720.0, 650.0), 3: (2200.0, 900.0, 750.0)}
 # t_d: bytes per node and shape of the tangent model (3D: 2 KiTS19 kidneys at 33^3 on 2
 # ranks, 645/607 MiB peak against 429/380 with -h0 elastic: 6.3 kB per node and shape)
 TANGENT_PER_NODE = {2: 1600.0, 3: 6500.0}
