@@ -161,46 +161,79 @@ _ROWS3 = 113
 
 
 
-def _point_inputs(Q, T_N, R_OM, R_VA, R_VB):
-    """The kernels' per-point inputs of one cell, computed from nodal fields (nothing per
-    point is stored between calls): the Q1 interpolation of ``fem.cell_values``, with its
-    order of sums, so the values are those of interpolating first and storing."""
-
-    @njit(**_INLINE)
-    def values(B, vn, mis, corner, e):
-        """va = mis (1 - v_i)^2 and vb = mis v_i^2 at the points of cell e (rows R_VA, R_VB)
-        from the ghosted nodal v_i; mis = 0 leaves out the mismatch."""
-        for q in range(Q):
-            B[R_VB * Q + q] = 0.0
-        for c in range(Q):
-            vc = vn[corner[e, c]]
-            for q in range(Q):
-                B[R_VB * Q + q] += B[(T_N + c) * Q + q] * vc
-        for q in range(Q):
-            vq = B[R_VB * Q + q]
-            t = 1.0 - vq
-            B[R_VA * Q + q] = mis * (t * t)
-            B[R_VB * Q + q] = mis * (vq * vq)
-
-    @njit(**_INLINE)
-    def weight(B, cn, delta, corner, e):
-        """omega = (1 - delta) chi_i + delta at the points of cell e (row R_OM) from the
-        ghosted nodal chi_i."""
-        for q in range(Q):
-            B[R_OM * Q + q] = 0.0
-        for c in range(Q):
-            cc = cn[corner[e, c]]
-            for q in range(Q):
-                B[R_OM * Q + q] += B[(T_N + c) * Q + q] * cc
-        a = 1.0 - delta
-        for q in range(Q):
-            B[R_OM * Q + q] = a * B[R_OM * Q + q] + delta
-
-    return values, weight
+# The kernels' per-point inputs of one cell, computed from nodal fields when the cell is
+# taken (nothing per point is stored between calls): the Q1 interpolation of
+# ``fem.cell_values`` in its order of sums (0 + N0 f0 = N0 f0 exactly), so the values are
+# those of interpolating first and storing, bit for bit.  The corner values are loaded once
+# as scalars and each point's sum is one expression, vectorised across the points.
 
 
-_v_values_2d, _omega_2d = _point_inputs(_Q2, _T_N2, _R_OM2, _R_VA2, _R_VB2)
-_v_values_3d, _omega_3d = _point_inputs(_Q3, _T_N3, _R_OM3, _R_VA3, _R_VB3)
+@njit(**_INLINE)
+def _interp_2d(B, row, f, corner, e):
+    """B[row] = the Q1 interpolation at the points of cell e of the ghosted nodal f."""
+    Q = _Q2
+    f0, f1, f2, f3 = (f[corner[e, 0]], f[corner[e, 1]], f[corner[e, 2]], f[corner[e, 3]])
+    for q in range(Q):
+        B[row * Q + q] = (B[_T_N2 * Q + q] * f0 + B[(_T_N2 + 1) * Q + q] * f1
+                          + B[(_T_N2 + 2) * Q + q] * f2 + B[(_T_N2 + 3) * Q + q] * f3)
+
+
+@njit(**_INLINE)
+def _interp_3d(B, row, f, corner, e):
+    """B[row] = the Q1 interpolation at the points of cell e of the ghosted nodal f."""
+    Q = _Q3
+    f0, f1, f2, f3 = (f[corner[e, 0]], f[corner[e, 1]], f[corner[e, 2]], f[corner[e, 3]])
+    f4, f5, f6, f7 = (f[corner[e, 4]], f[corner[e, 5]], f[corner[e, 6]], f[corner[e, 7]])
+    for q in range(Q):
+        B[row * Q + q] = (B[_T_N3 * Q + q] * f0 + B[(_T_N3 + 1) * Q + q] * f1
+                          + B[(_T_N3 + 2) * Q + q] * f2 + B[(_T_N3 + 3) * Q + q] * f3
+                          + B[(_T_N3 + 4) * Q + q] * f4 + B[(_T_N3 + 5) * Q + q] * f5
+                          + B[(_T_N3 + 6) * Q + q] * f6 + B[(_T_N3 + 7) * Q + q] * f7)
+
+
+@njit(**_INLINE)
+def _v_terms(B, Q, R_VA, R_VB, mis):
+    """va = mis (1 - v_i)^2 and vb = mis v_i^2 from v_i at the points (row R_VB)."""
+    for q in range(Q):
+        vq = B[R_VB * Q + q]
+        t = 1.0 - vq
+        B[R_VA * Q + q] = mis * (t * t)
+        B[R_VB * Q + q] = mis * (vq * vq)
+
+
+@njit(**_INLINE)
+def _v_values_2d(B, vn, mis, corner, e):
+    """va, vb at the points of cell e (rows _R_VA2, _R_VB2) from the nodal v_i."""
+    _interp_2d(B, _R_VB2, vn, corner, e)
+    _v_terms(B, _Q2, _R_VA2, _R_VB2, mis)
+
+
+@njit(**_INLINE)
+def _v_values_3d(B, vn, mis, corner, e):
+    """va, vb at the points of cell e (rows _R_VA3, _R_VB3) from the nodal v_i."""
+    _interp_3d(B, _R_VB3, vn, corner, e)
+    _v_terms(B, _Q3, _R_VA3, _R_VB3, mis)
+
+
+@njit(**_INLINE)
+def _omega_terms(B, Q, R_OM, delta):
+    a = 1.0 - delta
+    for q in range(Q):
+        B[R_OM * Q + q] = a * B[R_OM * Q + q] + delta
+
+
+@njit(**_INLINE)
+def _omega_2d(B, cn, delta, corner, e):
+    """omega = (1 - delta) chi_i + delta at the points of cell e (row _R_OM2)."""
+    _interp_2d(B, _R_OM2, cn, corner, e)
+    _omega_terms(B, _Q2, _R_OM2, delta)
+
+
+@njit(**_INLINE)
+def _omega_3d(B, cn, delta, corner, e):
+    """omega = (1 - delta) chi_i + delta at the points of cell e (row _R_OM3)."""
+    _interp_3d(B, _R_OM3, cn, corner, e)
+    _omega_terms(B, _Q3, _R_OM3, delta)
 
 
 @njit(**_OPTS)

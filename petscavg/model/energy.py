@@ -363,22 +363,28 @@ class LevelProblem:
         b.set(0.0)
         scale = self.mismatch_factor / self.eps
         radius = 2 if self.c1 else 1
-        for i, u in enumerate(displacements):
-            ug = lev.ghosted(u, dof=d)
-            lo, hi = self._bounds(ug)
-            if np.any(hi < lo):
-                continue
-            shape = hi - lo + 1
+        # every shape's contribution into one stencil over the box that holds all their
+        # targets, inserted once: the insertion (MatSetValues of 3^d entries per node) cost
+        # more than the kernels when it was done shape by shape
+        ghosted = [lev.ghosted(u, dof=d) for u in displacements]
+        bounds = [self._bounds(ug) for ug in ghosted]
+        touched = [i for i, (lo, hi) in enumerate(bounds) if not np.any(hi < lo)]
+        if touched:
+            lo = np.min([bounds[i][0] for i in touched], axis=0)
+            shape = np.max([bounds[i][1] for i in touched], axis=0) - lo + 1
             stencil = np.zeros((int(np.prod(shape)), (2 * radius + 1)**d))
             rhs = np.zeros(int(np.prod(shape)))
-            if self.c1:
-                va, vb = self._point_v(i)
-                smooth.system_2d(ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, va, vb, lo,
-                                 shape, lev.h, lev.n, scale, stencil, rhs)
-            else:
-                assembly.mismatch_system(ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N,
-                                         self.v_nodes[i], lo, shape, d, lev.h, lev.n,
-                                         scale, stencil, rhs)
+            for i in touched:
+                ug = ghosted[i]
+                if self.c1:
+                    va, vb = self._point_v(i)
+                    smooth.system_2d(ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, va, vb,
+                                     lo, shape, lev.h, lev.n, scale, stencil, rhs)
+                else:
+                    assembly.mismatch_system(ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N,
+                                             self.v_nodes[i], lo, shape, d, lev.h, lev.n,
+                                             scale, stencil, rhs)
+            del ghosted
             lev.add_stencil(A, lo, shape, stencil, radius=radius)
             rows = lev.box_index(lo, shape).ravel().astype(PETSc.IntType)
             b.setValues(rows, rhs, addv=PETSc.InsertMode.ADD_VALUES)
