@@ -88,6 +88,10 @@ OPTIONS = [
     ("grey_threshold", float, -1.0, "grey threshold in [0, 1] of the normalised image (-1: Otsu)"),
     ("grey", bool, False, "segment grey images (Ambrosio-Tortorelli, -seg_* options) "
      "instead of thresholding them"),
+    ("joint", bool, False, "joint segmentation and averaging of grey images (4.3): the "
+     "smoothed images u_i and edge sets v_i are unknowns beside V and Phi_i (implies -grey 1; "
+     "the elastic domain is homogeneous unless -elastic_domain is given; -seg_alpha, "
+     "-seg_beta, -seg_nu weigh (4.1))"),
     ("monitor_output", int, 0, "also write a time series every N alternations (0: never)"),
     ("figures", bool, True, "write PNG figures of the result"),
     ("bench", bool, False, "also measure the triad bandwidth for the performance report"),
@@ -167,6 +171,7 @@ class Parameters:
     components: int = _D["components"]
     grey_threshold: float = _D["grey_threshold"]
     grey: bool = _D["grey"]
+    joint: bool = _D["joint"]
     monitor_output: int = _D["monitor_output"]
     figures: bool = _D["figures"]
     bench: bool = _D["bench"]
@@ -221,6 +226,12 @@ class Parameters:
         """Raise UserError for values that make no sense."""
         if self.coarse_level < 2:
             raise UserError(f"-coarse_level {self.coarse_level}: must be at least 2")
+        if self.joint and self.descent == "reduced":
+            raise UserError("-joint 1 works with the alternation (-descent lmvm or sd), not "
+                            "with -descent reduced")
+        if self.joint and self.restart:
+            raise UserError("-restart: a run with -joint 1 cannot be continued yet (its "
+                            "checkpoints do not hold the segmented images); run it again")
         if self.level < 0:
             raise UserError(f"-level {self.level}: must be positive (or 0: by dimension)")
         if self.level and self.level < self.coarse_level:
@@ -323,6 +334,10 @@ def read_parameters(files: Optional[list] = None) -> Parameters:
         if opts.hasName("shapes"):
             raise UserError("give input files either on the command line or with -shapes")
         values["shapes"] = ",".join(files)
+    if values["joint"]:  # (4.3): grey inputs segmented, W over all of Omega
+        values["grey"] = True
+        if not opts.hasName("elastic_domain"):
+            values["elastic_domain"] = "homogeneous"
     params = Parameters(**values)
     if not params.case:
         ofile = opts.getString("options_file", "")

@@ -275,6 +275,18 @@ class Level:
         vec.assemble()
         return vec
 
+    def weighted_load(self, weight) -> PETSc.Vec:
+        """M[w] 1, the load vector int w phi_a (w at the Gauss points of the owned cells, an
+        array or a scalar), as a new global vector.  Collective."""
+        lo, shape = self.cell_box()
+        stencil = weighted_stencil(weight, 0.0, self.wq, self.N, self.dN, self.cell_index,
+                                   lo, shape)
+        vec = self.da.createGlobalVec()
+        vec.setValues(self.box_index(lo, shape).ravel().astype(PETSc.IntType),
+                      stencil.sum(axis=1), addv=PETSc.InsertMode.ADD_VALUES)
+        vec.assemble()
+        return vec
+
     def mass(self) -> PETSc.Mat:
         """Q1 mass matrix M[1] (scalar).  Collective."""
         if self._mass is None:

@@ -102,6 +102,9 @@ class LevelProblem:
             cg = np.ones(level.num_ghost) if params.homogeneous else level.ghosted(chi_i)
             self.chi_nodes.append(cg)
             self.omega_nodes.append((1.0 - self.delta) * cg + self.delta)
+        # the Ambrosio-Tortorelli energies (4.1) of the joint model (4.3), with their weight
+        # 1/n: set by the joint segmentation step, 0 otherwise
+        self.segmentation_energy = 0.0
         self.gathers = [BoxGather(level) for _ in range(self.n_shapes)]
         self._memo: list = [None] * self.n_shapes  # [u, V, terms, gradient or None]
         self.evaluations = 0  # of one shape's energy (computed, not remembered)
@@ -112,6 +115,47 @@ class LevelProblem:
         self._ones = level.da.createGlobalVec()
         self._ones.set(1.0)
         self._m1 = level.mass_times_one()
+
+    def set_input(self, i: int, v_i: PETSc.Vec, chi_i: PETSc.Vec) -> None:
+        """New input fields of shape i (the joint model's v_i-step): the nodal fields the
+        kernels read are refreshed and the remembered evaluation of shape i is dropped.
+        Collective."""
+        lev = self.level
+        self.v_nodes[i] = lev.ghosted(v_i)
+        if not self.params.homogeneous:
+            self.chi_nodes[i] = lev.ghosted(chi_i)
+            self.omega_nodes[i] = (1.0 - self.delta) * self.chi_nodes[i] + self.delta
+        memo, self._memo[i] = self._memo[i], None
+        if memo is not None:
+            for vec in (memo[0], memo[1], memo[3]):
+                if vec is not None:
+                    vec.destroy()
+
+    def composed_values(self, i: int, u: PETSc.Vec, V: PETSc.Vec) -> np.ndarray:
+        """V(Phi_i(x_q)) at the Gauss points of the owned cells (ncell, nq): the Q1 V,
+        1 outside Omega, as the energy sees it.  Collective."""
+        lev = self.level
+        ug = lev.ghosted(u, dof=lev.dim)
+        vbox, lo, shape = self._box_values(i, ug, V)
+        if vbox.size == 0:  # every point of this rank outside Omega
+            return np.ones((lev.num_cells, lev.wq.size))
+        phi = (lev.x0[:, None, :] + lev.xq[None]
+               + np.einsum("eck,qc->eqk", ug[lev.corner], lev.N))
+        outside = np.any((phi < 0.0) | (phi > 1.0), axis=2)
+        s = phi * (1.0 / lev.h)
+        t = np.minimum(s.astype(np.int64), lev.n - 2)
+        xi = s - t
+        stride = np.cumprod([1] + [int(k) for k in shape[:-1]])
+        base = ((t - lo) * stride).sum(axis=2)
+        value = np.zeros(base.shape)
+        for c in range(2**lev.dim):
+            bits = [(c >> k) & 1 for k in range(lev.dim)]
+            w = np.ones(base.shape)
+            for k, b in enumerate(bits):
+                w *= xi[..., k] if b else 1.0 - xi[..., k]
+            offset = int(sum(b * stride[k] for k, b in enumerate(bits)))
+            value += w * vbox[np.where(outside, 0, base + offset)]
+        return np.where(outside, 1.0, value)
 
     def stretch_modulus(self) -> float:
         """d^2/dt^2 W(I + t e1 e1^T) at t = 0: the stiffness of W at the identity under a
@@ -325,7 +369,7 @@ class LevelProblem:
     def total(self, terms: list[ShapeEnergy], length: float) -> float:
         """The total energy (4.2) from its terms."""
         return float(sum(self.objective(i, t) for i, t in enumerate(terms))
-                     + self.params.mu * length)
+                     + self.params.mu * length + self.segmentation_energy)
 
     # -----------------------------------------------------------------------------------------
 

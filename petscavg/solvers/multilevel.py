@@ -33,6 +33,7 @@ from ..profiling import event
 from .riesz import RieszMap
 from .phasefield import PhaseFieldSolver
 from .alignment import initial_displacements
+from .joint import JointSegmentation
 from .reduced import ReducedDescent
 from .segmentation import segmented_fields
 
@@ -289,6 +290,9 @@ class Averager:
             return V, us, inputs, masks, summary
         descent = DeformationSolver(problem, riesz, prm.descent_steps, prm.descent,
                                     prm.h0_for(level.dim), prm.h0_scale, prm.h0_renew)
+        joint = None
+        if prm.joint:
+            joint = JointSegmentation(problem, self.shapes, inputs, masks, prm, eps)
         nodes = level.n**level.dim
         V_old = V.duplicate()
         u_old = [u.duplicate() for u in us]
@@ -310,6 +314,8 @@ class Averager:
         try:
             if mid is None:
                 unfold(problem, us, V)
+            if joint is not None:
+                joint.start()
             for it in range(start + 1, prm.max_it + 1):
                 t0 = time.perf_counter()
                 V.copy(V_old)
@@ -327,12 +333,17 @@ class Averager:
                 # the (symmetric) start before the descent brings it down
                 g_ref = max(norms)
                 reports, after_v = [], []
+                segmentation_before = problem.segmentation_energy
                 event("phi-step").begin()
                 for i, u in enumerate(us):
                     report = descent.descend(i, u, V)
                     reports.append(report)
                     after_v.append(descent.first_value)
                 event("phi-step").end()
+                if joint is not None:
+                    event("joint-step").begin()
+                    joint.step(us, V)
+                    event("joint-step").end()
                 event("energy").begin()
                 terms = [problem.shape_energy(i, u, V) for i, u in enumerate(us)]
                 event("energy").end()
@@ -346,7 +357,8 @@ class Averager:
                 evaluations = problem.evaluations
                 record = Alternation(
                     level=level.level, iteration=it, energy=energy,
-                    energy_after_v=float(sum(after_v) + prm.mu * length),
+                    energy_after_v=float(sum(after_v) + prm.mu * length
+                                         + segmentation_before),
                     elastic=[t.elastic for t in terms], mismatch=[t.mismatch for t in terms],
                     length=length, v_iterations=v_its,
                     tao_iterations=[r.iterations for r in reports],
@@ -390,6 +402,8 @@ class Averager:
         finally:
             V_old.destroy()
             destroy_all(u_old)
+            if joint is not None:
+                joint.destroy()
             descent.destroy()
             riesz.destroy()
             vsolver.destroy()

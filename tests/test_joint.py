@@ -1,0 +1,84 @@
+"""The joint segmentation and averaging of grey images (4.3): an edge that one image blurs
+away is restored from the other images."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+
+from problems import run_cli
+
+N = 129  # pixels per side of the generated images
+BLUR_FROM = 0.55  # the third image is blurred right of this (fraction of the width)
+ELLIPSES = ((0.28, 0.2), (0.24, 0.24), (0.2, 0.28))  # semi-axes (x, y), fractions of N - 1
+
+
+def _images(folder) -> list[str]:
+    """Three ellipses as grey PNGs; the third's right side blurred by a Gaussian of sigma
+    16 pixels, so that the separate segmentation (4.1) finds little of its edge there."""
+    from PIL import Image
+    from scipy import ndimage
+
+    y, x = np.mgrid[0:N, 0:N] / (N - 1)
+    paths = []
+    for k, (rx, ry) in enumerate(ELLIPSES):
+        image = ((((x - 0.5) / rx) ** 2 + ((y - 0.5) / ry) ** 2) <= 1.0).astype(float)
+        if k == 2:
+            image = np.where(x > BLUR_FROM, ndimage.gaussian_filter(image, 16.0), image)
+        path = folder / f"ellipse{k}.png"
+        Image.fromarray((np.clip(image, 0.0, 1.0) * 255).astype(np.uint8)).save(path)
+        paths.append(str(path))
+    return paths
+
+
+def edge_dice(average_h5, i: int = 2) -> tuple[float, float]:
+    """Dice of input i's edge set {v_i < 1/2} against the band within 1.5 node spacings of
+    its true ellipse, on the blurred side and on the sharp side of the image."""
+    with h5py.File(average_h5, "r") as f:
+        v = f[f"input_{i}"][...]
+        M, off = f.attrs[f"frame_matrix_{i}"], f.attrs[f"frame_offset_{i}"]
+    n = v.shape[0]
+    h = 1.0 / (n - 1)
+    rows, cols = np.mgrid[0:n, 0:n]
+    pixel = np.stack([cols * h, rows * h], axis=-1) @ M.T + off  # Omega -> pixels (x, y)
+    rx, ry = (a * (N - 1) for a in ELLIPSES[i])
+    c = 0.5 * (N - 1)
+    r = np.hypot((pixel[..., 0] - c) / rx, (pixel[..., 1] - c) / ry)
+    band = np.abs(r - 1.0) * min(rx, ry) <= 1.5 * M[0, 0] * h
+    blurred = pixel[..., 0] > BLUR_FROM * (N - 1)
+    edge = v < 0.5
+
+    def dice(side):
+        a, b = edge & side, band & side
+        return 2.0 * (a & b).sum() / max(a.sum() + b.sum(), 1)
+
+    return dice(blurred), dice(~blurred)
+
+
+@pytest.mark.parametrize("ranks", [1, 2])
+def test_joint_model_restores_a_blurred_edge(tmp_path, ranks):
+    """Separate segmentation (-grey 1) against the joint model (-joint 1), the same inputs
+    and weights: the joint v_i finds the blurred edge far better and the sharp edges no
+    worse; the energy of every alternation is below the one before."""
+    import json
+
+    paths = _images(tmp_path)
+    common = ["-level", "6", "-gamma", "1e9", "-figures", "0"]
+    scores = {}
+    for mode in ("grey", "joint"):
+        out = tmp_path / mode
+        result = run_cli([*paths, f"-{mode}", "1", *common, "-outdir", str(out)],
+                         ranks=ranks, timeout=300)
+        assert result.returncode == 0, result.stderr[-3000:]
+        scores[mode] = edge_dice(out / "average.h5")
+        history = json.load(open(out / "summary.json"))["history"]
+        for level in {h["level"] for h in history}:
+            energies = [h["energy"] for h in history if h["level"] == level]
+            assert all(b <= a * (1 + 1e-12) for a, b in zip(energies, energies[1:])), level
+    print(f"\nedge-band Dice (blurred side, sharp side): separate {scores['grey']}, "
+          f"joint {scores['joint']}")
+    (sep_blurred, sep_sharp), (joint_blurred, joint_sharp) = scores["grey"], scores["joint"]
+    assert sep_blurred < 0.2  # the separate segmentation misses most of the blurred edge
+    assert joint_blurred > sep_blurred + 0.25
+    assert joint_sharp > sep_sharp - 0.02
