@@ -88,6 +88,11 @@ OPTIONS = [
     ("grey_threshold", float, -1.0, "grey threshold in [0, 1] of the normalised image (-1: Otsu)"),
     ("grey", bool, False, "segment grey images (Ambrosio-Tortorelli, -seg_* options) "
      "instead of thresholding them"),
+    ("grey_window", str, "", "-grey 1 volumes: the intensity window lo,hi in the volume's "
+     "units (e.g. -200,300 for a CT in Hounsfield units) mapped to [0, 1], clipped; '': "
+     "-grey_percentiles"),
+    ("grey_percentiles", str, "0,100", "-grey 1 volumes: the percentiles of the values "
+     "mapped to 0 and 1 when no -grey_window is given (e.g. 1,99)"),
     ("joint", bool, False, "joint segmentation and averaging of grey images (4.3): the "
      "smoothed images u_i and edge sets v_i are unknowns beside V and Phi_i (implies -grey 1; "
      "the elastic domain is homogeneous unless -elastic_domain is given; -seg_alpha, "
@@ -172,6 +177,8 @@ class Parameters:
     grey_threshold: float = _D["grey_threshold"]
     grey: bool = _D["grey"]
     joint: bool = _D["joint"]
+    grey_window: str = _D["grey_window"]
+    grey_percentiles: str = _D["grey_percentiles"]
     monitor_output: int = _D["monitor_output"]
     figures: bool = _D["figures"]
     bench: bool = _D["bench"]
@@ -215,6 +222,13 @@ class Parameters:
     def as_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
+    def grey_range(self) -> tuple:
+        """(-grey_window as (lo, hi) or None, -grey_percentiles as (lo, hi))."""
+        from .inputs.sources import number_pair
+
+        return (number_pair("grey_window", self.grey_window),
+                number_pair("grey_percentiles", self.grey_percentiles, (0.0, 100.0)))
+
     def resolve_level(self, dim: int) -> None:
         """-level 0 (the default) becomes the finest level for inputs of dimension dim:
         ``DEFAULT_LEVEL`` (257^2 in 2D; 65^3 in 3D, where 257^3 needs about 90 GB for two
@@ -226,6 +240,7 @@ class Parameters:
         """Raise UserError for values that make no sense."""
         if self.coarse_level < 2:
             raise UserError(f"-coarse_level {self.coarse_level}: must be at least 2")
+        self.grey_range()
         if self.joint and self.descent == "reduced":
             raise UserError("-joint 1 works with the alternation (-descent lmvm or sd), not "
                             "with -descent reduced")

@@ -61,11 +61,11 @@ def read_image(path: str, labels: Optional[np.ndarray], threshold: Optional[floa
         what = "thresholding"
     source = raster_source(path, mask, reversal(2), np.zeros(2), "pixel", components, what)
     if keep_grey and labels is None:
-        _keep_grey(source, grey, mask, threshold)
+        attach_grey(source, grey, mask, threshold)
     return own_raster(source, grey.shape, np.eye(3))
 
 
-def _keep_grey(source: Source, grey: np.ndarray, mask: np.ndarray,
+def attach_grey(source: Source, grey: np.ndarray, mask: np.ndarray,
                threshold: Optional[float]) -> None:
     """Attach the grey raster of an image to its source, scaled so that the mean of the
     background is 0 and the mean of the object 1.

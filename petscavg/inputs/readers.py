@@ -80,14 +80,17 @@ logger = logging.getLogger(__name__)
 
 
 def _read_source(path: str, labels: Optional[np.ndarray], threshold: Optional[float],
-                 components: int, dim: Optional[int], grey: bool = False) -> Source:
+                 components: int, dim: Optional[int], grey: bool = False,
+                 window: Optional[tuple] = None,
+                 percentiles: tuple = (0.0, 100.0)) -> Source:
     file, key = split_dataset(path)
     check_file(file)
     suffix = file_suffix(file)
     if suffix in IMAGE_SUFFIXES:
         return read_image(file, labels, threshold, components, keep_grey=grey)
     if suffix in NIFTI_SUFFIXES:
-        return read_nifti(file, labels, threshold, components)
+        return read_nifti(file, labels, threshold, components, keep_grey=grey, window=window,
+                          percentiles=percentiles)
     if suffix in ARRAY_SUFFIXES:
         return read_array(file, key, labels, threshold, components, dim)
     if suffix in GIFTI_SUFFIXES or is_meshio_suffix(file):
@@ -139,7 +142,8 @@ def _resample_grey(source: Source, frame_matrix: np.ndarray, frame_offset: np.nd
 def read_shapes(paths: list[str], *, resolution: int, margin: float = 0.1,
                 align: str = "centroid", label: str = "nonzero", components: int = 0,
                 threshold: Optional[float] = None, dim: Optional[int] = None,
-                grey: bool = False) -> list[MaskShape]:
+                grey: bool = False, grey_window: Optional[tuple] = None,
+                grey_percentiles: tuple = (0.0, 100.0)) -> list[MaskShape]:
     """Read all inputs, place them in one common frame and return one MaskShape per input.
 
     ``resolution``: nodes per direction covering Omega (at least 3); ``margin``: free space on
@@ -148,8 +152,9 @@ def read_shapes(paths: list[str], *, resolution: int, margin: float = 0.1,
     list of label values for label maps; ``components``: keep the k largest connected
     components (0: all); ``threshold``: grey-level threshold in [0, 1] (None: Otsu);
     ``dim``: force 2 or 3 (default: that of the first input; all inputs must agree);
-    ``grey``: return images as GreyShape objects that keep their grey values (module
-    docstring).
+    ``grey``: return images and NIfTI volumes as GreyShape objects that keep their grey
+    values (module docstring); a volume's values are mapped to [0, 1] by ``grey_window``
+    (lo, hi in its units) or else by its ``grey_percentiles``.
 
     Every shape has ``origin = 0``, ``spacing = 1 / (resolution - 1)`` and a ``frame`` mapping
     Omega to the input's original physical coordinates (module docstring).  User mistakes
@@ -178,7 +183,8 @@ def read_shapes(paths: list[str], *, resolution: int, margin: float = 0.1,
     for path in paths:
         try:
             source = _read_source(path, labels, threshold, int(components), dim,
-                                  grey=bool(grey))
+                                  grey=bool(grey), window=grey_window,
+                                  percentiles=grey_percentiles)
         except UserError:
             raise
         except MemoryError:
@@ -186,7 +192,8 @@ def read_shapes(paths: list[str], *, resolution: int, margin: float = 0.1,
         except Exception as err:  # a damaged file may fail anywhere in a library
             raise UserError(f"{path}: cannot read the file ({one_line(err)})") from None
         if grey and source.grey is None:
-            logger.warning("%s: grey values are kept for images only; read as a mask", path)
+            logger.warning("%s: grey values are kept for images and NIfTI volumes only; "
+                           "read as a mask", path)
         if dim is not None and source.dim != dim:
             raise UserError(f"{path}: the input is {source.dim}D but {dim}D was asked for")
         if sources and source.dim != sources[0].dim:

@@ -96,6 +96,39 @@ def select_labels(path: str, values: np.ndarray, labels: Optional[np.ndarray]) -
     return np.isin(values, labels)
 
 
+def number_pair(name: str, text: str, within: Optional[tuple] = None) -> Optional[tuple]:
+    """The option -name's "lo,hi" as two floats with lo < hi (and within ``within``), None
+    for an empty text; UserError otherwise."""
+    if not text:
+        return None
+    try:
+        lo, hi = (float(x) for x in text.split(","))
+    except ValueError:
+        raise UserError(f"-{name} {text}: expected two numbers lo,hi") from None
+    if not hi > lo:
+        raise UserError(f"-{name} {text}: hi must be above lo")
+    if within is not None and (lo < within[0] or hi > within[1]):
+        raise UserError(f"-{name} {text}: must lie in {within[0]:g}..{within[1]:g}")
+    return lo, hi
+
+
+def intensity_window(path: str, values: np.ndarray, window: Optional[tuple],
+                     percentiles: tuple = (0.0, 100.0)) -> np.ndarray:
+    """Grey values mapped to [0, 1] and clipped: from ``window`` = (lo, hi) in the values'
+    own units (Hounsfield units of a CT, say), else from the ``percentiles`` (p_lo, p_hi) of
+    the values (0, 100: their range)."""
+    if window is None:
+        lo, hi = (float(x) for x in np.percentile(values, percentiles))
+        what = f"the {percentiles[0]:g}-{percentiles[1]:g} percentiles"
+    else:
+        lo, hi = (float(x) for x in window)
+        what = "-grey_window"
+    if not hi > lo:
+        raise UserError(f"{path}: {what} of the grey values give an empty window "
+                        f"[{lo:g}, {hi:g}]: no contrast to segment")
+    return (np.clip(values.astype(float), lo, hi) - lo) / (hi - lo)
+
+
 def threshold_intensity(path: str, intensity: np.ndarray, threshold: Optional[float],
                          border_rule: bool) -> np.ndarray:
     """Foreground of a grey image: normalised intensity > threshold (Otsu's if None).

@@ -12,11 +12,17 @@ import numpy as np
 
 from ..errors import UserError
 from .paths import one_line, file_suffix
-from .sources import Source, check_finite, own_raster, raster_source, reversal, select_labels, threshold_intensity
+from .sources import (Source, check_finite, intensity_window, own_raster, raster_source,
+                      reversal, select_labels, threshold_intensity)
 
 
 def read_nifti(path: str, labels: Optional[np.ndarray], threshold: Optional[float],
-                components: int) -> Source:
+                components: int, keep_grey: bool = False, window: Optional[tuple] = None,
+                percentiles: tuple = (0.0, 100.0)) -> Source:
+    """A NIfTI volume: a label map, or with ``keep_grey`` (and no label selection) a grey
+    volume (CT, MR) whose values are mapped to [0, 1] by ``window`` or ``percentiles``
+    (:func:`~petscavg.inputs.sources.intensity_window`), thresholded (Otsu's, or
+    ``threshold``) for its mask and kept, as images keep theirs, for the segmentation."""
     import nibabel as nib
 
     try:
@@ -33,9 +39,20 @@ def read_nifti(path: str, labels: Optional[np.ndarray], threshold: Optional[floa
     except Exception as err:  # nibabel raises many types for a damaged file
         raise UserError(f"{path}: cannot read the NIfTI file ({one_line(err)})") from None
     units = unit if unit and unit != "unknown" else "mm"
-    mask, what = _volume_mask(path, values, labels, threshold)
+    grey = None
+    if keep_grey and labels is None:
+        _volume_mask(path, values, None, 0.5)  # the checks of numbers and finite values
+        grey = intensity_window(path, values, window, percentiles)
+        mask, what = threshold_intensity(path, grey, threshold, border_rule=False), \
+            "thresholding"
+    else:
+        mask, what = _volume_mask(path, values, labels, threshold)
     source = raster_source(path, mask, img.affine[:3, :3], img.affine[:3, 3], units,
                             components, what)
+    if grey is not None:
+        from .images import attach_grey as attach
+
+        attach(source, grey, mask, threshold)
     # nibabel's array is indexed (i, j, k): its C-order (z, y, x) shape is the reverse
     return own_raster(source, img.shape[::-1], img.affine)
 

@@ -40,6 +40,7 @@ doubled when TAO accepted the full first step and set to the accepted one otherw
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -62,6 +63,8 @@ class DescentReport:
     tau: float
     reason: str
 
+
+log = logging.getLogger(__name__)
 
 _TAO_REASONS = {v: k for k, v in vars(PETSc.TAO.Reason).items() if isinstance(v, int)}
 
@@ -101,6 +104,21 @@ def configure_lmvm(tao: PETSc.TAO, prefix: str, h0: PETSc.Mat, inverse,
     pc = ksp.getPC()
     pc.setType("python")
     pc.setPythonContext(inverse)
+
+
+def unfold(problem: LevelProblem, us: list, V: PETSc.Vec, halvings: int = 40) -> None:
+    """Damp each displacement towards the identity (halving it) while it folds, so that every
+    descent starts from finite energy (a fold can appear in 3D after prolongation: det D Phi
+    of a trilinear map is not bounded below by its values at the Gauss points).
+    Collective."""
+    for i, u in enumerate(us):
+        k = 0
+        while not problem.shape_energy(i, u, V).elastic < math.inf and k < halvings:
+            u.scale(0.5)
+            k += 1
+        if k:
+            log.warning("level %d: deformation %d folds at the start; damped by 2^-%d towards "
+                        "the identity", problem.level.level, i, k)
 
 
 def initial_hessian(problem: LevelProblem, i: int, sigma: float, kind: str, scale: float):

@@ -23,7 +23,7 @@ from .. import compat
 from ..errors import check_interrupt
 from ..output import checkpoint
 from ..output import fields as output
-from .deformation import DeformationSolver, initial_hessian
+from .deformation import DeformationSolver, initial_hessian, unfold
 from ..model.energy import LevelProblem
 from ..grid.level import Level, create_hierarchy
 from ..model.diagnostics import level_fields
@@ -84,21 +84,6 @@ class LevelSummary:
     evaluations: int = 0
     v_iterations: int = 0
     gradient_norms: list = field(default_factory=list)
-
-
-def unfold(problem: LevelProblem, us: list, V: PETSc.Vec, halvings: int = 40) -> None:
-    """Damp each displacement towards the identity (halving it) while it folds, so that every
-    descent starts from finite energy (a fold can appear in 3D after prolongation: det D Phi
-    of a trilinear map is not bounded below by its values at the Gauss points).
-    Collective."""
-    for i, u in enumerate(us):
-        k = 0
-        while not problem.shape_energy(i, u, V).elastic < math.inf and k < halvings:
-            u.scale(0.5)
-            k += 1
-        if k:
-            log.warning("level %d: deformation %d folds at the start; damped by 2^-%d towards "
-                        "the identity", problem.level.level, i, k)
 
 
 def _time_left(norms: list, gtol: float, seconds: list, left: int, window: int = 5) -> str:

@@ -197,7 +197,7 @@ class ReducedDescent:
     # -----------------------------------------------------------------------------------------
 
     def _start(self, us: list) -> float:
-        """Stack ``us`` (fold-free: ``multilevel.unfold``) into X; J at X."""
+        """Stack ``us`` (fold-free: ``deformation.unfold``) into X; J at X."""
         arr = self.X.getArray()
         for i, u in enumerate(us):
             arr[i * self.shapes.m:(i + 1) * self.shapes.m] = u.getArray(readonly=True)
