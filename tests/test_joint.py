@@ -82,3 +82,53 @@ def test_joint_model_restores_a_blurred_edge(tmp_path, ranks):
     assert sep_blurred < 0.2  # the separate segmentation misses most of the blurred edge
     assert joint_blurred > sep_blurred + 0.25
     assert joint_sharp > sep_sharp - 0.02
+
+
+def test_grey_volume_with_a_window(tmp_path):
+    """A CT-like NIfTI volume (an ellipsoid of 40 HU in air at -1000 HU) read with -grey 1
+    and the window -200,300: a GreyShape whose mask is the thresholding reader's and whose
+    grey values are about 1 in the object and 0 outside; an empty window and malformed
+    pairs are refused."""
+    import nibabel as nib
+
+    from petscavg.errors import UserError
+    from petscavg.inputs.grey import GreyShape
+    from petscavg.inputs.readers import read_shapes
+    from petscavg.inputs.sources import number_pair
+
+    n = 40
+    z, y, x = np.mgrid[0:n, 0:n, 0:n] / (n - 1)
+    ct = np.full((n, n, n), -1000.0)
+    ct[((x - 0.5) / 0.3) ** 2 + ((y - 0.5) / 0.25) ** 2 + ((z - 0.5) / 0.2) ** 2 <= 1] = 40.0
+    path = str(tmp_path / "ct.nii.gz")
+    nib.save(nib.Nifti1Image(ct.astype(np.int16), np.diag([1.5, 1.5, 2.0, 1.0])), path)
+    shape, = read_shapes([path], resolution=33, grey=True, grey_window=(-200.0, 300.0))
+    assert isinstance(shape, GreyShape) and shape.dim == 3
+    inside = shape.grey[shape.mask]
+    assert abs(np.median(inside) - 1.0) < 0.05 and abs(np.median(shape.grey[~shape.mask])) < 0.05
+    plain, = read_shapes([path], resolution=33, threshold=0.5)
+    assert np.array_equal(shape.mask, plain.mask) and shape.mask.any()
+    with pytest.raises(UserError, match="uniform"):  # all clipped to 0
+        read_shapes([path], resolution=33, grey=True, grey_window=(2000.0, 3000.0))
+    with pytest.raises(UserError, match="empty window"):  # both percentiles in the air
+        read_shapes([path], resolution=33, grey=True, grey_percentiles=(0.0, 1.0))
+    for text, within, match in (("1", None, "two numbers"), ("5,2", None, "hi must be above"),
+                                ("-1,99", (0.0, 100.0), "must lie in")):
+        with pytest.raises(UserError, match=match):
+            number_pair("grey_percentiles", text, within)
+
+
+def test_joint_options_checked():
+    """-joint 1 implies -grey 1 and homogeneous elasticity (4.3) unless -elastic_domain is
+    given; it refuses -restart and -descent reduced with one line each."""
+    from petscavg.errors import UserError
+    from petscavg.options import Parameters
+
+    with pytest.raises(UserError, match="cannot be continued"):
+        Parameters(joint=True, grey=True, restart="/tmp/x").validate()
+    with pytest.raises(UserError, match="descent reduced"):
+        Parameters(joint=True, grey=True, descent="reduced").validate()
+    result = run_cli(["a.png", "b.png", "-joint", "1", "-restart", "/nonexistent"], timeout=120)
+    assert result.returncode == 2
+    lines = [ln for ln in result.stderr.splitlines() if ln.startswith("petscavg: ")]
+    assert len(lines) == 1 and "cannot be continued" in lines[0], result.stderr[-2000:]
