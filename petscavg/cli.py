@@ -466,12 +466,8 @@ def run(files: list[str], want_help: bool, problems: list[str] | None = None) ->
         return 3
     except Interrupted as exc:
         saved = averager.saved if averager is not None else None
-        if averager is not None and params.joint:
-            saved = None  # its checkpoints do not hold the segmented images
         where = (f"{saved} saved in {params.outdir}; resume with the same "
                  f"command and -restart {params.outdir}" if saved is not None
-                 else "nothing to resume (-joint 1 runs cannot be restarted yet)"
-                 if averager is not None and params.joint
                  else "no checkpoint was written yet, nothing to resume")
         _error_line("interrupted", UserError(f"signal {exc.signum}: {where}"), mpi.rank)
         return 128 + exc.signum

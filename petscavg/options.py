@@ -244,9 +244,6 @@ class Parameters:
         if self.joint and self.descent == "reduced":
             raise UserError("-joint 1 works with the alternation (-descent lmvm or sd), not "
                             "with -descent reduced")
-        if self.joint and self.restart:
-            raise UserError("-restart: a run with -joint 1 cannot be continued yet (its "
-                            "checkpoints do not hold the segmented images); run it again")
         if self.level < 0:
             raise UserError(f"-level {self.level}: must be positive (or 0: by dimension)")
         if self.level and self.level < self.coarse_level:

@@ -120,15 +120,57 @@ def test_grey_volume_with_a_window(tmp_path):
 
 def test_joint_options_checked():
     """-joint 1 implies -grey 1 and homogeneous elasticity (4.3) unless -elastic_domain is
-    given; it refuses -restart and -descent reduced with one line each."""
-    from petscavg.errors import UserError
-    from petscavg.options import Parameters
+    given, and refuses -descent reduced with one line."""
+    from petsc4py import PETSc
 
-    with pytest.raises(UserError, match="cannot be continued"):
-        Parameters(joint=True, grey=True, restart="/tmp/x").validate()
+    from petscavg.errors import UserError
+    from petscavg.options import Parameters, read_parameters
+
     with pytest.raises(UserError, match="descent reduced"):
         Parameters(joint=True, grey=True, descent="reduced").validate()
-    result = run_cli(["a.png", "b.png", "-joint", "1", "-restart", "/nonexistent"], timeout=120)
-    assert result.returncode == 2
+    opts = PETSc.Options()
+    try:
+        opts.setValue("joint", "1")
+        params = read_parameters(["a.png"])
+        assert params.grey and params.homogeneous
+        opts.setValue("elastic_domain", "object")
+        assert not read_parameters(["a.png"]).homogeneous
+    finally:
+        opts.delValue("joint")
+        opts.delValue("elastic_domain")
+    result = run_cli(["a.png", "b.png", "-joint", "1", "-descent", "reduced"], timeout=120)
     lines = [ln for ln in result.stderr.splitlines() if ln.startswith("petscavg: ")]
-    assert len(lines) == 1 and "cannot be continued" in lines[0], result.stderr[-2000:]
+    assert result.returncode == 2 and len(lines) == 1 and "descent reduced" in lines[0]
+
+
+def test_joint_restart_is_exact(tmp_path):
+    """SIGTERM a -joint 1 run after a checkpoint within its last level, restart it: the
+    fields (V, the displacements and the jointly segmented v_i) and every energy are
+    bitwise those of the uninterrupted run."""
+    import json
+
+    from test_restart import _interrupt
+
+    paths = _images(tmp_path)
+    extra = [*paths, "-joint", "1", "-gamma", "1e9", "-checkpoint_every", "10"]
+    run = ["-level", "6", "-coarse_level", "5", "-figures", "0", "-gtol", "1e-4",
+           "-max_it", "60", "-h0_renew", "3", *extra]
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    result = run_cli([*run, "-outdir", str(whole)], timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "L6 it  30" in result.stdout  # long enough to be cut after alternation 10
+    rc, err = _interrupt(cut, 1, lambda c: (c.get("mid") or {}).get("level") == 6, extra)
+    assert rc != 0 and "interrupted" in err and "-restart" in err, err[-2000:]
+    again = run_cli([*run, "-restart", str(cut)], timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "restart: level 6 from alternation" in again.stdout
+    names = ("V", "displacement_0", "displacement_2", "input_2", "mask_2")
+    with h5py.File(whole / "average.h5", "r") as a, h5py.File(cut / "average.h5", "r") as b:
+        for name in names:
+            assert np.array_equal(a[name][()], b[name][()]), name
+
+    def energies(out):
+        with open(out / "summary.json", encoding="utf-8") as f:
+            return [h["energy"] for h in json.load(f)["history"]]
+
+    assert energies(whole) == energies(cut)

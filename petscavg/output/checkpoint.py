@@ -71,14 +71,26 @@ def mid_path(outdir: str) -> str:
     return os.path.join(outdir, "checkpoint_fields.h5")
 
 
-def write_fields(path: str, level, V: PETSc.Vec, us: list) -> None:
-    """V and the displacements (float64, each rank its owned block) into ``path``, written
+def write_fields(path: str, level, V: PETSc.Vec, us: list, extra: dict | None = None) -> None:
+    """V and the displacements (float64, each rank its owned block) into ``path``, with the
+    scalar node fields ``extra`` (name: vector; the joint model's u_i, v_i, chi_i), written
     under a partial name and renamed once complete.  Collective."""
     writer = LevelWriter(level, path[:-len(".h5")], {})
     writer.node_field("V", V)
     for i, u in enumerate(us):
         writer.node_field(f"displacement_{i}", u, dof=level.dim)
+    for name, vec in (extra or {}).items():
+        writer.node_field(name, vec)
     writer.close(xdmf=False)
+
+
+def load_named(path: str, level, targets: dict) -> None:
+    """Scalar node fields of a checkpoint into the given vectors (name: vector), each rank
+    reading its owned block.  Collective."""
+    slab = tuple(slice(s, e) for s, e in reversed(level.ranges))
+    with h5py.File(path, "r", driver="mpio", comm=level.comm.tompi4py()) as f:
+        for name, vec in targets.items():
+            vec.setArray(np.ascontiguousarray(f[name][slab]).ravel())
 
 
 def load_fields(path: str, level, n_shapes: int) -> tuple[PETSc.Vec, list]:

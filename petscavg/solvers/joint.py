@@ -18,7 +18,9 @@ the second is the segmentation's v-system plus the mismatch with the average, so
 that is blurred or missing in one image is drawn where V o Phi_i has it.  Each step lowers
 E_joint, so the alternation's energy still never increases.  chi_i follows u_i (the smooth
 threshold of the separate segmentation); (4.3) weighs W over all of Omega, so ``-joint 1``
-makes the elastic domain homogeneous unless ``-elastic_domain`` is given.
+makes the elastic domain homogeneous unless ``-elastic_domain`` is given.  The checkpoints
+within a level hold u_i, v_i and chi_i (:meth:`JointSegmentation.fields`), so a restart is
+exact as without the joint model.
 
 Collective on the level's communicator.
 """
@@ -70,6 +72,25 @@ class JointSegmentation:
         the first alternation on).  Collective."""
         for i in self.grey:
             self.seg.solve_u(self.u0[i], self.inputs[i], self.u[i])
+            self.energies[i] = self.seg.energy(self.u[i], self.inputs[i], self.u0[i])
+        self._publish()
+
+    def fields(self) -> dict:
+        """The state a checkpoint must hold (name: vector): u_i, v_i and chi_i of every grey
+        input."""
+        out = {}
+        for i in self.grey:
+            out.update({f"joint_u_{i}": self.u[i], f"joint_v_{i}": self.inputs[i],
+                        f"joint_chi_{i}": self.masks[i]})
+        return out
+
+    def resume(self, load) -> None:
+        """The state of a checkpoint (``load(fields())`` fills the vectors) instead of
+        :meth:`start`: the restarted level goes on from exactly the u_i, v_i, chi_i it
+        had.  Collective."""
+        load(self.fields())
+        for i in self.grey:
+            self.problem.set_input(i, self.inputs[i], self.masks[i])
             self.energies[i] = self.seg.energy(self.u[i], self.inputs[i], self.u0[i])
         self._publish()
 

@@ -299,7 +299,10 @@ class Averager:
         try:
             if mid is None:
                 unfold(problem, us, V)
-            if joint is not None:
+            if joint is not None and mid is not None:
+                joint.resume(lambda targets: checkpoint.load_named(
+                    checkpoint.mid_path(prm.outdir), level, targets))
+            elif joint is not None:
                 joint.start()
             for it in range(start + 1, prm.max_it + 1):
                 t0 = time.perf_counter()
@@ -377,7 +380,8 @@ class Averager:
                     # the histories restart here in every run: the checkpoint is the state
                     descent.restart_histories()
                     if write:
-                        checkpoint.write_fields(checkpoint.mid_path(prm.outdir), level, V, us)
+                        checkpoint.write_fields(checkpoint.mid_path(prm.outdir), level, V, us,
+                                                joint.fields() if joint else None)
                         self._checkpoint({
                             "level": level.level, "iteration": it, "quiet": quiet,
                             "previous": previous, "norms": norms, "v_iterations": v_total,
