@@ -19,13 +19,14 @@ Formats
 
 ``components=k > 0`` keeps the k largest connected components (26- / 8-connectivity).
 
-With ``grey=True`` (the option ``-grey 1``) an image keeps its grey values as well: the
+With ``grey=True`` (the option ``-grey 1``) an image or a NIfTI volume (its values first
+mapped to [0, 1] by ``grey_window`` or ``grey_percentiles``) keeps its grey values as well: the
 shape is a :class:`~petscavg.inputs.grey.GreyShape` whose mask is the thresholded image as
 above and whose grey raster (scaled so that the mean grey value of the background is 0 and
 that of the object 1, whichever phase is brighter in the image) is resampled in the same
 way (anti-aliased, linear interpolation, border values continued); its input phase fields come
-from the Ambrosio-Tortorelli segmentation of the grey values on each level.  Other inputs are
-read as masks.
+from the Ambrosio-Tortorelli segmentation of the grey values on each level.  Other inputs
+(arrays, surfaces) are read as masks.
 
 Physical coordinates (always listed in (x, y[, z]) order)
 -------------------------------------------------------

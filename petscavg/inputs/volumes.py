@@ -1,6 +1,7 @@
 """3D volumes (and 2D arrays) as sources: NIfTI through nibabel (world coordinates from the
 affine, RAS+ after ``as_closest_canonical``), ``.npy``/``.npz`` and HDF5 arrays (voxel units).
-Volumes are label maps, or grey volumes thresholded like images.  Not collective.
+Volumes are label maps, or grey volumes thresholded like images (with ``keep_grey``, NIfTI: their
+windowed grey values kept for the segmentation).  Not collective.
 """
 
 from __future__ import annotations
