@@ -87,15 +87,31 @@ def _mark_read(prefix: str, passed: dict) -> None:
             PETSc.Options().getString(prefix + name)
 
 
+# The quasi-Newton history per shape in 3D (PETSc's default 5 in 2D).  TAO LMVM keeps 35
+# vectors of a shape's size with 5 pairs, 29 with 3 (measured).  Two 3D cases descended
+# further in fewer evaluations with 3: two KiTS19 kidneys at 33^3 (200 alternations either
+# way) 3697 evaluations to energy 4.67528e6 against 4436 to 4.69289e6, three cylinders at
+# 33^3 converged in 92 alternations (929 evaluations) against 108 (1051).
+HISTORY_3D = 3
+
+
 def configure_lmvm(tao: PETSc.TAO, prefix: str, h0: PETSc.Mat, inverse,
-                   defaults: dict | None = None) -> None:
+                   defaults: dict | None = None, history: int | None = None) -> None:
     """Set up a TAO LMVM whose initial Hessian is ``h0`` (the Riesz map), applied inverted by
     the PCPYTHON context ``inverse``; Armijo's line search by default, which backs off from
-    the infinite energy of a fold (``defaults``: more default options).  Collective."""
+    the infinite energy of a fold (``defaults``: more default options; ``history``: the
+    quasi-Newton history's default size instead of PETSc's 5).  Collective."""
     tao.setLMVMH0(h0)
     passed = _lmvm_matrix_options(prefix)
-    with solver_defaults(prefix, {"tao_ls_type": "armijo", **(defaults or {})}), \
-            solver_defaults("", passed):
+    defaults = {"tao_ls_type": "armijo", **(defaults or {})}
+    name = "tao_lmvm_mat_lmvm_hist_size"
+    if history is not None and name not in passed:
+        # PETSc 3.18 reads it unprefixed, later versions under the TAO's prefix
+        defaults[name] = str(history)
+        unprefixed = {name: str(history)}
+    else:
+        unprefixed = {}
+    with solver_defaults(prefix, defaults), solver_defaults("", {**passed, **unprefixed}):
         tao.setFromOptions()
         tao.setUp()
         _mark_read(prefix, passed)
@@ -186,7 +202,8 @@ class DeformationSolver:
         tao.setMonitor(self._monitor)
         tao.setSolution(self._x)
         configure_lmvm(tao, self.prefix, self.h0[i].matrix, RieszPC(self.h0[i]),
-                       {"tao_lmvm_recycle": "true" if self.recycle else "false"})
+                       {"tao_lmvm_recycle": "true" if self.recycle else "false"},
+                       history=HISTORY_3D if self.problem.level.dim == 3 else None)
         return tao
 
     def restart_histories(self) -> None:
