@@ -89,12 +89,12 @@ def _read_on_root(params, comm) -> list:
             from .inputs.paths import expand_inputs
             from .inputs.readers import read_shapes
 
+            window, percentiles = params.grey_range()
             shapes = read_shapes(
                 expand_inputs(files), resolution=resolution, margin=params.margin,
                 align=params.align, label=params.label, components=params.components,
                 threshold=None if params.grey_threshold == -1.0 else params.grey_threshold,
-                grey=bool(params.grey), grey_window=params.grey_range()[0],
-                grey_percentiles=params.grey_range()[1])
+                grey=bool(params.grey), grey_window=window, grey_percentiles=percentiles)
         dims = {s.dim for s in shapes}
         if len(dims) > 1:
             raise UserError("inputs mix 2D and 3D shapes")

@@ -268,19 +268,18 @@ class Level:
         """M 1, the integrals of the basis functions, as a new global vector (without
         assembling M).  Collective."""
         m, _ = reference_matrices(self.dim)
-        lo, shape, stencil = self._element_stencil(m * self.h**self.dim)
-        vec = self.da.createGlobalVec()
-        vec.setValues(self.box_index(lo, shape).ravel().astype(PETSc.IntType),
-                      stencil.sum(axis=1), addv=PETSc.InsertMode.ADD_VALUES)
-        vec.assemble()
-        return vec
+        return self._row_sums(*self._element_stencil(m * self.h**self.dim))
 
     def weighted_load(self, weight) -> PETSc.Vec:
         """M[w] 1, the load vector int w phi_a (w at the Gauss points of the owned cells, an
         array or a scalar), as a new global vector.  Collective."""
         lo, shape = self.cell_box()
-        stencil = weighted_stencil(weight, 0.0, self.wq, self.N, self.dN, self.cell_index,
-                                   lo, shape)
+        return self._row_sums(lo, shape, weighted_stencil(
+            weight, 0.0, self.wq, self.N, self.dN, self.cell_index, lo, shape))
+
+    def _row_sums(self, lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray) -> PETSc.Vec:
+        """The operator of a box's stencil applied to 1, as a new global vector (the rows'
+        sums, added across the ranks).  Collective."""
         vec = self.da.createGlobalVec()
         vec.setValues(self.box_index(lo, shape).ravel().astype(PETSc.IntType),
                       stencil.sum(axis=1), addv=PETSc.InsertMode.ADD_VALUES)

@@ -42,7 +42,7 @@ def read_nifti(path: str, labels: Optional[np.ndarray], threshold: Optional[floa
     units = unit if unit and unit != "unknown" else "mm"
     grey = None
     if keep_grey and labels is None:
-        _volume_mask(path, values, None, 0.5)  # the checks of numbers and finite values
+        _check_values(path, values)
         grey = intensity_window(path, values, window, percentiles)
         mask, what = threshold_intensity(path, grey, threshold, border_rule=False), \
             "thresholding"
@@ -58,11 +58,16 @@ def read_nifti(path: str, labels: Optional[np.ndarray], threshold: Optional[floa
     return own_raster(source, img.shape[::-1], img.affine)
 
 
-def _volume_mask(path: str, values: np.ndarray, labels: Optional[np.ndarray],
-                 threshold: Optional[float]) -> tuple[np.ndarray, str]:
+def _check_values(path: str, values: np.ndarray) -> None:
+    """UserError unless the array holds finite numbers."""
     if not (np.issubdtype(values.dtype, np.number) or values.dtype == bool):
         raise UserError(f"{path}: the array holds {values.dtype} values, not numbers")
     check_finite(path, values)
+
+
+def _volume_mask(path: str, values: np.ndarray, labels: Optional[np.ndarray],
+                 threshold: Optional[float]) -> tuple[np.ndarray, str]:
+    _check_values(path, values)
     if threshold is not None:
         return threshold_intensity(path, values.astype(float), threshold, border_rule=False), \
             "thresholding"

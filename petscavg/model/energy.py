@@ -125,6 +125,10 @@ class LevelProblem:
         if not self.params.homogeneous:
             self.chi_nodes[i] = lev.ghosted(chi_i)
             self.omega_nodes[i] = (1.0 - self.delta) * self.chi_nodes[i] + self.delta
+        self._forget(i)
+
+    def _forget(self, i: int) -> None:
+        """Drop the remembered evaluation of shape i (its vectors destroyed)."""
         memo, self._memo[i] = self._memo[i], None
         if memo is not None:
             for vec in (memo[0], memo[1], memo[3]):
@@ -439,9 +443,7 @@ class LevelProblem:
     def destroy(self) -> None:
         for g in self.gathers:
             g.destroy()
-        for memo in filter(None, self._memo):
-            for vec in (memo[0], memo[1], memo[3]):
-                if vec is not None:
-                    vec.destroy()
+        for i in range(self.n_shapes):
+            self._forget(i)
         for obj in (self.length_matrix, self._ones, self._m1):
             obj.destroy()

@@ -125,8 +125,11 @@ def fma_peak(width: int = 128, flops: float = 2e9, repeats: int = 5) -> float:
 # Per-cell work is divided by the 2^d points of the cell (a cell has as many corners).
 #
 # 3D (Q = 8 points and corners per cell), per point:
-#   inputs         omega, va, vb from the nodal chi_i, v_i (``_point_inputs``): two Q1
-#                  interpolations 2 x 8 x 2, (1 - v)^2 and v^2 times mis 5, omega 2     39
+#   inputs         omega, va, vb from the nodal chi_i, v_i (``_omega_3d``, ``_v_values_3d``):
+#                  two Q1 interpolations 2 x 8 x 2, (1 - v)^2 and v^2 times mis 5,
+#                  omega 2                                                             39
+#                  (counted for sums started from 0; ``_interp_3d`` starts them from the
+#                  first product, 2 flops fewer: the totals below are 2 too high)
 #   Phi            3 x (x0 + xq: 1, sum of 8 products: 16)                             51
 #   D Phi          9 x (sum of 8 products: 16)                                        144
 #   density and stress (``density_stress_3d_simd``)                                    94

@@ -27,17 +27,12 @@ Collective on the level's communicator.
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 from petsc4py import PETSc
 
 from ..inputs.grey import GreyShape
-from ..kernels.fem import gradient_norm2
 from ..model.energy import LevelProblem
 from .segmentation import CHI_WIDTH, Segmentation
-
-log = logging.getLogger(__name__)
 
 
 class JointSegmentation:
@@ -54,8 +49,7 @@ class JointSegmentation:
         self.inputs, self.masks = inputs, masks
         self.gamma = params.gamma
         self.eps = float(eps)
-        self.seg_params = params.segmentation()
-        self.seg = Segmentation(lev, eps, self.seg_params)
+        self.seg = Segmentation(lev, eps, params.segmentation())
         self.grey = [i for i, s in enumerate(shapes) if isinstance(s, GreyShape)]
         self.thresholds = {i: shapes[i].threshold for i in self.grey}
         self.u0, self.u = {}, {}
@@ -65,7 +59,6 @@ class JointSegmentation:
             self.u0[i] = u0
             self.u[i] = u0.copy()
         self.energies: dict = {}
-        self.iterations: list = []
 
     def start(self) -> None:
         """The u_i-step for the level's starting v_i (the energy then includes E_AT from
@@ -108,21 +101,14 @@ class JointSegmentation:
             self.energies[i] = self.seg.energy(self.u[i], v, self.u0[i])
             its.append((its_u, its_v))
         self._publish()
-        self.iterations.append(its)
         return its
 
     def _solve_v(self, i: int, u: PETSc.Vec, V: PETSc.Vec) -> int:
-        lev, prm = self.level, self.seg_params
+        """The v_i-system: (4.1)'s with gamma F_i's terms, c = V o Phi_i."""
         c = self.problem.composed_values(i, u, V)
         couple = self.gamma / self.eps
-        g = gradient_norm2(lev.ghosted(self.u[i]), lev.corner, lev.dN)
-        self.seg._assemble(self.seg.A_v, prm.beta * g + prm.nu / (4.0 * self.eps)
-                           + couple * (c * c + (1.0 - c) ** 2), prm.nu * self.eps)
-        rhs = lev.weighted_load(prm.nu / (4.0 * self.eps) + couple * c * c)
-        try:
-            return self.seg._solve(self.seg.A_v, rhs, self.inputs[i], "joint v_i-system")
-        finally:
-            rhs.destroy()
+        return self.seg.solve_v(self.u[i], self.inputs[i],
+                                coupling=(couple * (c * c + (1.0 - c) ** 2), couple * c * c))
 
     def _threshold(self, i: int) -> None:
         """chi_i: the smooth threshold of u_i, as the separate segmentation makes it."""

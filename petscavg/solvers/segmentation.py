@@ -143,11 +143,13 @@ class Segmentation:
         self._assemble(self.A_u, prm.alpha, prm.beta * (vq * vq + prm.k))
         return self.A_u
 
-    def assemble_v_system(self, u: PETSc.Vec) -> PETSc.Mat:
-        """A_v = beta M[|grad u|^2] + nu (eps L + M / (4 eps)) for the given u.  Collective."""
+    def assemble_v_system(self, u: PETSc.Vec, extra_mass=0.0) -> PETSc.Mat:
+        """A_v = beta M[|grad u|^2] + nu (eps L + M / (4 eps)) + M[extra_mass] for the given
+        u (``extra_mass`` at the Gauss points: the joint model's coupling).  Collective."""
         lev, prm = self.level, self.params
         g = gradient_norm2(lev.ghosted(u), lev.corner, lev.dN)
-        self._assemble(self.A_v, prm.beta * g + prm.nu / (4.0 * self.eps), prm.nu * self.eps)
+        self._assemble(self.A_v, prm.beta * g + prm.nu / (4.0 * self.eps) + extra_mass,
+                       prm.nu * self.eps)
         return self.A_v
 
     def _rhs_u(self, u0: PETSc.Vec) -> PETSc.Vec:
@@ -168,10 +170,21 @@ class Segmentation:
         self.assemble_u_system(v)
         return self._solve(self.A_u, self._rhs_u(u0), u, "u-system")
 
-    def solve_v(self, u: PETSc.Vec, v: PETSc.Vec) -> int:
-        """v = argmin E_AT[u, .]; v on entry is the initial guess.  Returns KSP iterations."""
-        self.assemble_v_system(u)
-        return self._solve(self.A_v, self.b_v, v, "v-system")
+    def solve_v(self, u: PETSc.Vec, v: PETSc.Vec, coupling: tuple | None = None) -> int:
+        """v = argmin E_AT[u, .]; v on entry is the initial guess.  Returns KSP iterations.
+
+        ``coupling`` = (m, r) at the Gauss points adds int m v^2 - 2 r v to E_AT (the joint
+        model's mismatch with the average): M[m] in the matrix, M[r] 1 on the right."""
+        if coupling is None:
+            self.assemble_v_system(u)
+            return self._solve(self.A_v, self.b_v, v, "v-system")
+        mass, load = coupling
+        self.assemble_v_system(u, mass)
+        rhs = self.level.weighted_load(self.params.nu / (4.0 * self.eps) + load)
+        try:
+            return self._solve(self.A_v, rhs, v, "joint v_i-system")
+        finally:
+            rhs.destroy()
 
     # -----------------------------------------------------------------------------------------
     # energy and derivatives
