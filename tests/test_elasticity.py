@@ -216,6 +216,30 @@ def _assembly_level(dim):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("amplitude", [0.04, 0.3])
+def test_target_bounds_hold_every_deformed_gauss_point(dim, amplitude):
+    """The box of nodes that target_bounds gives (from Phi at the cell corners) holds the
+    target cell of every deformed Gauss point in Omega, and is at most a node wider on each
+    side than the smallest such box (the larger amplitude moves points out of Omega)."""
+    from problems import smooth_displacement
+
+    from petscavg.kernels import assembly
+
+    lev = _assembly_level(dim)
+    u = smooth_displacement(lev, amplitude, seed=4)
+    ug = lev.ghosted(u, dof=dim)
+    u.destroy()
+    lo, hi = assembly.target_bounds(ug, lev.corner, lev.x0, lev.xq, lev.N, dim, lev.h, lev.n)
+    phi = lev.x0[:, None, :] + lev.xq[None] + np.einsum("qc,eck->eqk", lev.N, ug[lev.corner])
+    points = phi.reshape(-1, dim)
+    points = points[np.all((points >= 0.0) & (points <= 1.0), axis=1)]
+    assert len(points)
+    cells = np.minimum((points / lev.h).astype(int), lev.n - 2)
+    assert np.all(lo <= cells.min(axis=0)) and np.all(hi >= cells.max(axis=0) + 1)
+    assert np.all(lo >= cells.min(axis=0) - 2) and np.all(hi <= cells.max(axis=0) + 3)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("name", ["paper", "with_area", "large_integers", "general"])
 def test_assembled_elastic_energy_and_gradient(dim, name):
     """assembly.shape_energy (the variant it picks for the material) integrates the reference

@@ -121,8 +121,7 @@ _R_CG2 = 24  # 2 w ((va + vb) v - vb) grad v (2 rows)
 _C_DX2 = 26  # dN[q, c, 0], row per point q (corner-major tables, 4 rows each)
 _C_DY2 = 30
 _C_N2 = 34
-_R_LO2 = 42  # target_bounds: lowest and highest cell per point lane (2 + 2 rows)
-_R_HI2 = 44
+# rows 42-45 free
 _R_IDX2 = 46  # box index of the target cell's lowest node (-1: outside Omega)
 _R_XI2 = 47  # local coordinates in the target cell (2 rows)
 _R_V2 = 49  # v at the target cell's 4 nodes (4 rows)
@@ -149,8 +148,7 @@ _C_DX3 = 54  # 8 rows each
 _C_DY3 = 62
 _C_DZ3 = 70
 _C_N3 = 78
-_R_LO3 = 92  # 3 + 3 rows
-_R_HI3 = 95
+# rows 92-97 free
 _R_IDX3 = 98  # box index of the target cell's lowest node (-1: outside Omega)
 _R_XI3 = 99  # local coordinates in the target cell (3 rows)
 _R_V3 = 102  # v at the target cell's 8 nodes (8 rows)
@@ -408,82 +406,46 @@ def _gradient_3d(B, q, ul):
 # target_bounds
 
 
-@njit(**_INLINE)
-def _bounds_from_lanes(B, lo_row, hi_row, dim, h, n):
-    """(lo, hi) node indices from per-lane extremes of the deformed points inside Omega.
-
-    The cell index min(int(p / h), n - 2) is monotone in p, so the extreme cells are those of
-    the extreme coordinates."""
-    Q = 2**dim
-    invh = 1.0 / h
+@njit(**_OPTS)
+def _corner_bounds(u, corner, x0, h, n):
+    """(lo, hi) node indices from the extremes of Phi at the corners of the owned cells."""
+    dim = u.shape[1]
+    cmin = np.full(dim, np.inf)
+    cmax = np.full(dim, -np.inf)
+    for e in range(corner.shape[0]):
+        for c in range(corner.shape[1]):
+            node = corner[e, c]
+            for k in range(dim):
+                p = x0[e, k] + ((c >> k) & 1) * h + u[node, k]
+                cmin[k] = _fmin(cmin[k], p)
+                cmax[k] = _fmax(cmax[k], p)
     lo = np.full(dim, n, dtype=np.int64)
     hi = np.full(dim, -1, dtype=np.int64)
+    invh = 1.0 / h
     for k in range(dim):
-        pmin = 2.0
-        pmax = -1.0
-        for q in range(Q):
-            pmin = _fmin(pmin, B[(lo_row + k) * Q + q])
-            pmax = _fmax(pmax, B[(hi_row + k) * Q + q])
-        if pmax >= 0.0:
-            t, _ = _cell_coord(pmin, invh, n - 2)
-            lo[k] = t
-            t, _ = _cell_coord(pmax, invh, n - 2)
-            hi[k] = t + 1
+        a = _fmax(cmin[k], 0.0)
+        b = _fmin(cmax[k], 1.0)
+        if not a <= b:  # no point of this layer of Omega: none at all
+            return np.full(dim, n, dtype=np.int64), np.full(dim, -1, dtype=np.int64)
+        # a node more on either side: a point's coordinate, rounded, may lie beyond the
+        # rounded corners' where it is a convex combination of them
+        ta, _ = _cell_coord(a, invh, n - 2)
+        tb, _ = _cell_coord(b, invh, n - 2)
+        lo[k] = max(ta - 1, 0)
+        hi[k] = min(tb + 2, n - 1)
     return lo, hi
 
 
-@njit(**_OPTS)
-def _target_bounds_2d(u, corner, x0, xq, N, h, n):
-    Q = _Q2
-    B = _point_tables_2d(xq, N)
-    nq = xq.shape[0]  # = Q; a run-time trip count here vectorises better
-    for q in range(Q):
-        for k in range(2):
-            B[(_R_LO2 + k) * Q + q] = 2.0
-            B[(_R_HI2 + k) * Q + q] = -1.0
-    for e in range(corner.shape[0]):
-        ul = _corners_2d(u, corner, x0, e)
-        for q in range(nq):
-            px, py = _phi_2d(B, q, ul)
-            inside = not _outside2(px, py)
-            lx, ly = B[_R_LO2 * Q + q], B[(_R_LO2 + 1) * Q + q]
-            hx, hy = B[_R_HI2 * Q + q], B[(_R_HI2 + 1) * Q + q]
-            B[_R_LO2 * Q + q] = _fmin(lx, px) if inside else lx
-            B[(_R_LO2 + 1) * Q + q] = _fmin(ly, py) if inside else ly
-            B[_R_HI2 * Q + q] = _fmax(hx, px) if inside else hx
-            B[(_R_HI2 + 1) * Q + q] = _fmax(hy, py) if inside else hy
-    return _bounds_from_lanes(B, _R_LO2, _R_HI2, 2, h, n)
-
-
-@njit(**_OPTS)
-def _target_bounds_3d(u, corner, x0, xq, N, h, n):
-    Q = _Q3
-    B = _point_tables_3d(xq, N)
-    for q in range(Q):
-        for k in range(3):
-            B[(_R_LO3 + k) * Q + q] = 2.0
-            B[(_R_HI3 + k) * Q + q] = -1.0
-    for e in range(corner.shape[0]):
-        ul = _corners_3d(u, corner, x0, e)
-        for q in range(Q):
-            px, py, pz = _phi_3d(B, q, ul)
-            inside = not _outside3(px, py, pz)
-            lx, ly, lz = B[_R_LO3 * Q + q], B[(_R_LO3 + 1) * Q + q], B[(_R_LO3 + 2) * Q + q]
-            hx, hy, hz = B[_R_HI3 * Q + q], B[(_R_HI3 + 1) * Q + q], B[(_R_HI3 + 2) * Q + q]
-            B[_R_LO3 * Q + q] = _fmin(lx, px) if inside else lx
-            B[(_R_LO3 + 1) * Q + q] = _fmin(ly, py) if inside else ly
-            B[(_R_LO3 + 2) * Q + q] = _fmin(lz, pz) if inside else lz
-            B[_R_HI3 * Q + q] = _fmax(hx, px) if inside else hx
-            B[(_R_HI3 + 1) * Q + q] = _fmax(hy, py) if inside else hy
-            B[(_R_HI3 + 2) * Q + q] = _fmax(hz, pz) if inside else hz
-    return _bounds_from_lanes(B, _R_LO3, _R_HI3, 3, h, n)
-
-
 def target_bounds(u, corner, x0, xq, N, dim, h, n):
-    """Smallest and largest node index (per direction) touched by deformed points in Omega."""
+    """Smallest and largest node index (per direction) that V o Phi may read at the Gauss
+    points of the owned cells (hi < lo: none).
+
+    Phi is multilinear on a cell, so its value at a Gauss point is a convex combination of
+    its values at the cell's corners, and the box of the corners (cut to Omega) holds every
+    deformed point in Omega: one pass over the corners, a fifth of the work of placing the
+    points (measured on a 33^3 level: 2.2 of 37 s of a run went into the points)."""
     _check(dim, corner, xq, N)
-    kernel = _target_bounds_2d if dim == 2 else _target_bounds_3d
-    return kernel(u, corner, x0, xq, N, h, n)
+    return _corner_bounds(u, corner, x0, h, n)
 
 
 # ---------------------------------------------------------------------------------------------

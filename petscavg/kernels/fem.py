@@ -210,69 +210,101 @@ def corner_volume(u, corner, h, omega, weight, r, s, want, grad):
     return _corner_volume_3d(u, corner, h, omega, weight, r, s, want, grad)
 
 
+# the pairs of corners (lower, upper) joined by the cell's 4 edges along each axis, corners
+# numbered by their bits (x, y, z)
+_EDGES = tuple(tuple((a, a | (1 << k)) for a in range(8) if not (a >> k) & 1) for k in range(3))
+
+
 @njit(**_OPTS)
 def _corner_volume_3d(u, corner, h, omega, weight, r, s, want, grad):
-    """corner_volume in 3D: the 12 edge differences of a cell once, then per corner a
-    (bits x, y, z) its three edges: x-edge a >> 1, y-edge (a & 1) | ((a >> 2) << 1), z-edge
-    a & 3 (edges numbered by the bits of their lower corner other than their own)."""
+    """corner_volume in 3D, in lanes over the 8 corners of a cell (rows of 8 that the
+    compiler vectorises): column k of D Phi at corner a is the difference along the cell's
+    edge of axis k through a.  The cell's gradient is summed per edge (both corners of an
+    edge move its two nodes, with opposite signs) and added to ``grad`` once per node."""
     ncell = corner.shape[0]
     inv_h = 1.0 / h
     total = 0.0
     best = np.inf
-    E = np.empty((3, 4, 3))  # E[k, edge, i]: d u_i / d x_k along edge of direction k
-    lo_of = np.empty((3, 4), dtype=np.int64)  # lower and upper corner of each edge
-    hi_of = np.empty((3, 4), dtype=np.int64)
-    for k in range(3):
-        m = 0
-        for a in range(8):
-            if not (a >> k) & 1:
-                lo_of[k, m] = a
-                hi_of[k, m] = a | (1 << k)
-                m += 1
-    F = np.empty((3, 3))
-    C = np.empty((3, 3))
+    simple = r == 2.0 and s == 2.0
+    U = np.empty((3, 8))
+    F = np.empty((9, 8))  # F[3 i + k, a] = d Phi_i / d x_k at corner a
+    C = np.empty((9, 8))  # its cofactors, d det / d F
+    det = np.empty(8)
+    dg = np.empty(8)
+    L = np.empty((8, 3))
     for e in range(ncell):
-        for k in range(3):
-            for m in range(4):
-                nlo = corner[e, lo_of[k, m]]
-                nhi = corner[e, hi_of[k, m]]
-                for i in range(3):
-                    E[k, m, i] = (u[nhi, i] - u[nlo, i]) * inv_h
         for a in range(8):
-            ex = a >> 1
-            ey = (a & 1) | ((a >> 2) << 1)
-            ez = a & 3
-            for i in range(3):
-                F[i, 0] = E[0, ex, i]
-                F[i, 1] = E[1, ey, i]
-                F[i, 2] = E[2, ez, i]
-                F[i, i] += 1.0
-            C[0, 0] = F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1]
-            C[0, 1] = F[1, 2] * F[2, 0] - F[1, 0] * F[2, 2]
-            C[0, 2] = F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]
-            C[1, 0] = F[2, 1] * F[0, 2] - F[2, 2] * F[0, 1]
-            C[1, 1] = F[2, 2] * F[0, 0] - F[2, 0] * F[0, 2]
-            C[1, 2] = F[2, 0] * F[0, 1] - F[2, 1] * F[0, 0]
-            C[2, 0] = F[0, 1] * F[1, 2] - F[0, 2] * F[1, 1]
-            C[2, 1] = F[0, 2] * F[1, 0] - F[0, 0] * F[1, 2]
-            C[2, 2] = F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]
-            det = F[0, 0] * C[0, 0] + F[0, 1] * C[0, 1] + F[0, 2] * C[0, 2]
-            if det < best:
-                best = det
-            if not det > 0.0:
+            c = corner[e, a]
+            U[0, a] = u[c, 0]
+            U[1, a] = u[c, 1]
+            U[2, a] = u[c, 2]
+        for i in range(3):
+            x0 = (U[i, 1] - U[i, 0]) * inv_h  # the x-edges from corners 0, 2, 4, 6
+            x1 = (U[i, 3] - U[i, 2]) * inv_h
+            x2 = (U[i, 5] - U[i, 4]) * inv_h
+            x3 = (U[i, 7] - U[i, 6]) * inv_h
+            y0 = (U[i, 2] - U[i, 0]) * inv_h  # the y-edges from corners 0, 1, 4, 5
+            y1 = (U[i, 3] - U[i, 1]) * inv_h
+            y2 = (U[i, 6] - U[i, 4]) * inv_h
+            y3 = (U[i, 7] - U[i, 5]) * inv_h
+            z0 = (U[i, 4] - U[i, 0]) * inv_h  # the z-edges from corners 0, 1, 2, 3
+            z1 = (U[i, 5] - U[i, 1]) * inv_h
+            z2 = (U[i, 6] - U[i, 2]) * inv_h
+            z3 = (U[i, 7] - U[i, 3]) * inv_h
+            rx, ry, rz = 3 * i, 3 * i + 1, 3 * i + 2
+            F[rx, 0], F[rx, 1], F[rx, 2], F[rx, 3] = x0, x0, x1, x1
+            F[rx, 4], F[rx, 5], F[rx, 6], F[rx, 7] = x2, x2, x3, x3
+            F[ry, 0], F[ry, 1], F[ry, 2], F[ry, 3] = y0, y1, y0, y1
+            F[ry, 4], F[ry, 5], F[ry, 6], F[ry, 7] = y2, y3, y2, y3
+            F[rz, 0], F[rz, 1], F[rz, 2], F[rz, 3] = z0, z1, z2, z3
+            F[rz, 4], F[rz, 5], F[rz, 6], F[rz, 7] = z0, z1, z2, z3
+        for a in range(8):
+            F[0, a] += 1.0
+            F[4, a] += 1.0
+            F[8, a] += 1.0
+            C[0, a] = F[4, a] * F[8, a] - F[5, a] * F[7, a]
+            C[1, a] = F[5, a] * F[6, a] - F[3, a] * F[8, a]
+            C[2, a] = F[3, a] * F[7, a] - F[4, a] * F[6, a]
+            C[3, a] = F[7, a] * F[2, a] - F[8, a] * F[1, a]
+            C[4, a] = F[8, a] * F[0, a] - F[6, a] * F[2, a]
+            C[5, a] = F[6, a] * F[1, a] - F[7, a] * F[0, a]
+            C[6, a] = F[1, a] * F[5, a] - F[2, a] * F[4, a]
+            C[7, a] = F[2, a] * F[3, a] - F[0, a] * F[5, a]
+            C[8, a] = F[0, a] * F[4, a] - F[1, a] * F[3, a]
+            det[a] = F[0, a] * C[0, a] + F[1, a] * C[1, a] + F[2, a] * C[2, a]
+        for a in range(8):  # in corner order, as the energy's sum has always been taken
+            d = det[a]
+            dg[a] = 0.0
+            if d < best:
+                best = d
+            if not d > 0.0:
                 total = np.inf
                 continue
             wa = weight * omega[corner[e, a]]
-            value, slope = _gamma(det, r, s)
-            total += wa * value
-            if want:
-                dg = wa * slope * inv_h
-                edges = (ex, ey, ez)
-                for k in range(3):
-                    nlo = corner[e, lo_of[k, edges[k]]]
-                    nhi = corner[e, hi_of[k, edges[k]]]
-                    for i in range(3):
-                        gk = dg * C[i, k]
-                        grad[nhi, i] += gk
-                        grad[nlo, i] -= gk
+            if simple:
+                d2 = d * d
+                inv2 = 1.0 / d2
+                total += wa * (inv2 + d2 - 2.0)
+                dg[a] = wa * 2.0 * (d - inv2 / d) * inv_h
+            else:
+                value, slope = _gamma(d, r, s)
+                total += wa * value
+                dg[a] = wa * slope * inv_h
+        if not want:
+            continue
+        for a in range(8):
+            for m in range(9):
+                C[m, a] *= dg[a]
+        L[:, :] = 0.0
+        for k in range(3):
+            for lo, hi in _EDGES[k]:
+                for i in range(3):
+                    g = C[3 * i + k, lo] + C[3 * i + k, hi]
+                    L[hi, i] += g
+                    L[lo, i] -= g
+        for a in range(8):
+            c = corner[e, a]
+            grad[c, 0] += L[a, 0]
+            grad[c, 1] += L[a, 1]
+            grad[c, 2] += L[a, 2]
     return total, best

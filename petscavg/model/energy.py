@@ -300,11 +300,27 @@ class LevelProblem:
     def _shape_energy(self, i: int, u: PETSc.Vec, V: PETSc.Vec,
                       grad: PETSc.Vec | None) -> ShapeEnergy:
         lev = self.level
+        comm = lev.comm.tompi4py()
         ug = lev.ghosted(u, dof=lev.dim)
-        vbox, lo, shape = self._box_values(i, ug, V)
         want = grad is not None
-        g = np.zeros((lev.num_ghost, lev.dim, 2)) if want else np.zeros((1, lev.dim, 2))
         t0 = time.perf_counter()
+        # the corners first: a fold there is infinite energy whatever the rest, and most of
+        # the trial steps that a line search backs off from fold at a corner (a quarter of
+        # the evaluations of two kidneys at 33^3), so they cost a corner pass alone
+        gc = np.zeros((lev.num_ghost, lev.dim)) if want else np.zeros((1, lev.dim))
+        wc, corner_det = corner_volume(ug, lev.corner, lev.h, self.omega_nodes[i],
+                                       self._corner_weight, self.params.r, self.params.s,
+                                       want, gc)
+        ok = wc < np.inf and corner_det > CORNER_DET_MIN * lev.h
+        both = np.array([corner_det, float(ok)])
+        comm.Allreduce(MPI.IN_PLACE, both, op=MPI.MIN)
+        lowest, ok = both
+        if not ok:
+            if want:
+                grad.set(0.0)
+            return ShapeEnergy(np.inf, np.nan, float(lowest))
+        vbox, lo, shape = self._box_values(i, ug, V)
+        g = np.zeros((lev.num_ghost, lev.dim, 2)) if want else np.zeros((1, lev.dim, 2))
         # with the C1 composition the Q1 kernel gives the elastic part alone (mis = 0)
         w, f, mindet = assembly.shape_energy(
             ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, lev.dN, self.v_nodes[i],
@@ -317,18 +333,11 @@ class LevelProblem:
                                    vbox, lo, shape, lev.h, lev.n, want, gm)
             if want:
                 g[:, :, 1] += gm
-        gc = np.zeros((lev.num_ghost, lev.dim)) if want else np.zeros((1, lev.dim))
-        wc, corner_det = corner_volume(ug, lev.corner, lev.h, self.omega_nodes[i],
-                                       self._corner_weight, self.params.r, self.params.s,
-                                       want, gc)
         self._count(time.perf_counter() - t0, ug, g if want else None)
         w += wc
         if want:
             g[:, :, 0] += gc
         mindet = min(mindet, corner_det)
-        if not corner_det > CORNER_DET_MIN * lev.h:
-            w = np.inf
-        comm = lev.comm.tompi4py()
         w, f = comm.allreduce(np.array([w, f]), op=MPI.SUM)
         mindet = comm.allreduce(mindet, op=MPI.MIN)
         if want:
