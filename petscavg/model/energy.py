@@ -311,6 +311,7 @@ class LevelProblem:
         wc, corner_det = corner_volume(ug, lev.corner, lev.h, self.omega_nodes[i],
                                        self._corner_weight, self.params.r, self.params.s,
                                        want, gc)
+        seconds = time.perf_counter() - t0
         ok = wc < np.inf and corner_det > CORNER_DET_MIN * lev.h
         both = np.array([corner_det, float(ok)])
         comm.Allreduce(MPI.IN_PLACE, both, op=MPI.MIN)
@@ -321,6 +322,7 @@ class LevelProblem:
             return ShapeEnergy(np.inf, np.nan, float(lowest))
         vbox, lo, shape = self._box_values(i, ug, V)
         g = np.zeros((lev.num_ghost, lev.dim, 2)) if want else np.zeros((1, lev.dim, 2))
+        t0 = time.perf_counter()
         # with the C1 composition the Q1 kernel gives the elastic part alone (mis = 0)
         w, f, mindet = assembly.shape_energy(
             ug, lev.corner, lev.x0, lev.xq, lev.wq, lev.N, lev.dN, self.v_nodes[i],
@@ -333,7 +335,8 @@ class LevelProblem:
                                    vbox, lo, shape, lev.h, lev.n, want, gm)
             if want:
                 g[:, :, 1] += gm
-        self._count(time.perf_counter() - t0, ug, g if want else None)
+        # the kernels' time (the folds' corner passes, not followed by the rest, left out)
+        self._count(seconds + time.perf_counter() - t0, ug, g if want else None)
         w += wc
         if want:
             g[:, :, 0] += gc
