@@ -24,6 +24,38 @@ def _push_node(lev, node, shift):
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_fold_is_remembered_and_checked_first(dim):
+    """After an evaluation that folds, the cells that folded are checked first: the next
+    folding trial is infinite energy again (its min det is the folding corner's), and a trial
+    that does not fold there gets the same energy as a fresh evaluation."""
+    problem, lev, _ = small_problem(dim=dim, level=4 if dim == 2 else 3)
+    fresh, _, _ = small_problem(dim=dim, level=4 if dim == 2 else 3)
+    V = lev.da.createGlobalVec()
+    V.set(1.0)
+    node, axis = np.full(dim, 0.5), np.eye(dim)[0]
+    folds = [_push_node(lev, node, t * lev.h * axis) for t in (1.2, 1.1)]
+    fine = _push_node(lev, node, 0.5 * lev.h * axis)
+    try:
+        assert problem.shape_energy(0, folds[0], V).elastic == np.inf
+        remembered = lev.comm.tompi4py().allreduce(problem._folded[0].size)
+        assert remembered > 0
+        again = problem.shape_energy(0, folds[1], V)
+        assert again.elastic == np.inf
+        assert again.min_det == pytest.approx(-0.1, abs=1e-12)
+        ok = problem.shape_energy(0, fine, V)
+        expected = fresh.shape_energy(0, fine, V)
+        assert np.isfinite(ok.elastic)
+        assert (ok.elastic, ok.mismatch, ok.min_det) == (
+            expected.elastic, expected.mismatch, expected.min_det)
+    finally:
+        for vec in (*folds, fine, V):
+            vec.destroy()
+        problem.destroy()
+        fresh.destroy()
+
+
+@pytest.mark.mpi
 @pytest.mark.parametrize("t", [0.9, 1.05, 1.2])
 def test_folds_at_cell_corners_are_infinite_energy(t):
     """Pushing one node by t h along x gives det D Phi = 1 - t (1 - eta) on the cells to its

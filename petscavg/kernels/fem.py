@@ -308,3 +308,53 @@ def _corner_volume_3d(u, corner, h, omega, weight, r, s, want, grad):
             grad[c, 1] += L[a, 1]
             grad[c, 2] += L[a, 2]
     return total, best
+
+
+@njit(**_OPTS)
+def _cell_min_det(u, corner, e, h):
+    """The smallest det D Phi at the corners of cell e (2^d corners, numbered by their bits
+    (x, y, z)), by the edge differences of :func:`corner_volume`."""
+    d = u.shape[1]
+    inv_h = 1.0 / h
+    best = np.inf
+    F = np.empty((3, 3))
+    for a in range(corner.shape[1]):
+        for k in range(d):
+            lo = corner[e, a & ~(1 << k)]
+            hi = corner[e, a | (1 << k)]
+            for i in range(d):
+                F[i, k] = (u[hi, i] - u[lo, i]) * inv_h + (1.0 if i == k else 0.0)
+        if d == 2:
+            det = F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]
+        else:
+            det = (F[0, 0] * (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1])
+                   + F[0, 1] * (F[1, 2] * F[2, 0] - F[1, 0] * F[2, 2])
+                   + F[0, 2] * (F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]))
+        if not det >= best:  # NaN too
+            best = det
+    return best
+
+
+@njit(**_OPTS)
+def fold_cells(u, corner, h, barrier, out):
+    """Write into ``out`` the first owned cells (up to its length) with a corner at
+    det D Phi <= barrier; returns how many were written."""
+    count = 0
+    for e in range(corner.shape[0]):
+        if not _cell_min_det(u, corner, e, h) > barrier:
+            out[count] = e
+            count += 1
+            if count == out.shape[0]:
+                break
+    return count
+
+
+@njit(**_OPTS)
+def lowest_det_of(u, corner, h, cells):
+    """The smallest det D Phi at the corners of the given cells (inf for none)."""
+    best = np.inf
+    for e in cells:
+        det = _cell_min_det(u, corner, e, h)
+        if not det >= best:
+            best = det
+    return best

@@ -29,7 +29,8 @@ from ..errors import UserError
 from ..kernels import assembly, smooth
 from ..kernels.elasticity import density
 from ..kernels.tangent import coupled_stencil
-from ..kernels.fem import cell_values, corner_volume, gradient_norm2
+from ..kernels.fem import (cell_values, corner_volume, fold_cells, gradient_norm2,
+                           lowest_det_of)
 
 
 @dataclass
@@ -107,6 +108,8 @@ class LevelProblem:
         self.segmentation_energy = 0.0
         self.gathers = [BoxGather(level) for _ in range(self.n_shapes)]
         self._memo: list = [None] * self.n_shapes  # [u, V, terms, gradient or None]
+        # per shape, the owned cells where its last folding evaluation folded
+        self._folded = [np.zeros(0, dtype=np.int64) for _ in range(self.n_shapes)]
         self.evaluations = 0  # of one shape's energy (computed, not remembered)
         # L[V] = V^T (eps K + M / (4 eps)) V - (2 V - 1)^T M 1 / (4 eps): the length's
         # matrix and M 1 are all it needs (no mass or stiffness matrix of its own)
@@ -303,23 +306,31 @@ class LevelProblem:
         comm = lev.comm.tompi4py()
         ug = lev.ghosted(u, dof=lev.dim)
         want = grad is not None
+        barrier = CORNER_DET_MIN * lev.h
+        # Folds first: a corner at det <= barrier is infinite energy whatever the rest, and
+        # most trial steps of the line searches fold (a quarter of the evaluations of two
+        # kidneys at 33^3, most of those early on a 65^3 level).  A line search backs off
+        # along one direction, so its next trial mostly folds where the last one did: the
+        # cells that folded last are checked before anything else.
+        seen = lowest_det_of(ug, lev.corner, lev.h, self._folded[i])
+        lowest = self._reduce_folds(seen > barrier, seen)
+        if lowest is not None:
+            if want:
+                grad.set(0.0)
+            return ShapeEnergy(np.inf, np.nan, lowest)
         t0 = time.perf_counter()
-        # the corners first: a fold there is infinite energy whatever the rest, and most of
-        # the trial steps that a line search backs off from fold at a corner (a quarter of
-        # the evaluations of two kidneys at 33^3), so they cost a corner pass alone
         gc = np.zeros((lev.num_ghost, lev.dim)) if want else np.zeros((1, lev.dim))
         wc, corner_det = corner_volume(ug, lev.corner, lev.h, self.omega_nodes[i],
                                        self._corner_weight, self.params.r, self.params.s,
                                        want, gc)
         seconds = time.perf_counter() - t0
-        ok = wc < np.inf and corner_det > CORNER_DET_MIN * lev.h
-        both = np.array([corner_det, float(ok)])
-        comm.Allreduce(MPI.IN_PLACE, both, op=MPI.MIN)
-        lowest, ok = both
-        if not ok:
+        lowest = self._reduce_folds(wc < np.inf and corner_det > barrier, corner_det)
+        if lowest is not None:
+            out = np.empty(16, dtype=np.int64)
+            self._folded[i] = out[:fold_cells(ug, lev.corner, lev.h, barrier, out)].copy()
             if want:
                 grad.set(0.0)
-            return ShapeEnergy(np.inf, np.nan, float(lowest))
+            return ShapeEnergy(np.inf, np.nan, lowest)
         vbox, lo, shape = self._box_values(i, ug, V)
         g = np.zeros((lev.num_ghost, lev.dim, 2)) if want else np.zeros((1, lev.dim, 2))
         t0 = time.perf_counter()
@@ -351,6 +362,13 @@ class LevelProblem:
             lev.dav.localToGlobal(loc, grad, addv=PETSc.InsertMode.ADD_VALUES)
             lev.dav.restoreLocalVec(loc)
         return ShapeEnergy(float(w), float(f) / self.eps, float(mindet))
+
+    def _reduce_folds(self, ok: bool, det: float) -> float | None:
+        """The smallest det over the ranks if some rank folds (not ok), else None.
+        Collective."""
+        both = np.array([det, float(ok)])
+        self.level.comm.tompi4py().Allreduce(MPI.IN_PLACE, both, op=MPI.MIN)
+        return None if both[1] else float(both[0])
 
     def _count(self, seconds: float, ug: np.ndarray, g) -> None:
         lev = self.level
