@@ -412,13 +412,14 @@ def _corner_bounds(u, corner, x0, h, n):
     dim = u.shape[1]
     cmin = np.full(dim, np.inf)
     cmax = np.full(dim, -np.inf)
-    for e in range(corner.shape[0]):
-        for c in range(corner.shape[1]):
-            node = corner[e, c]
-            for k in range(dim):
-                p = x0[e, k] + ((c >> k) & 1) * h + u[node, k]
-                cmin[k] = _fmin(cmin[k], p)
-                cmax[k] = _fmax(cmax[k], p)
+    for k in range(dim):  # one axis at a time: the extremes stay in registers
+        lo_k, hi_k = np.inf, -np.inf
+        for e in range(corner.shape[0]):
+            for c in range(corner.shape[1]):
+                p = x0[e, k] + ((c >> k) & 1) * h + u[corner[e, c], k]
+                lo_k = _fmin(lo_k, p)
+                hi_k = _fmax(hi_k, p)
+        cmin[k], cmax[k] = lo_k, hi_k
     lo = np.full(dim, n, dtype=np.int64)
     hi = np.full(dim, -1, dtype=np.int64)
     invh = 1.0 / h
