@@ -216,6 +216,35 @@ def _assembly_level(dim):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
+def test_fold_cells_agree_with_the_corner_rule(dim):
+    """fold_cells and lowest_det_of see the corner dets of corner_volume: the same smallest
+    det, the cells whose corners fold, and a NaN displacement as a fold."""
+    from problems import smooth_displacement
+
+    from petscavg.kernels.fem import corner_volume, fold_cells, lowest_det_of
+
+    lev = _assembly_level(dim)
+    u = smooth_displacement(lev, 0.3, seed=2)
+    ug = lev.ghosted(u, dof=dim)
+    u.destroy()
+    omega = np.ones(lev.num_ghost)
+    _, best = corner_volume(ug, lev.corner, lev.h, omega, 1.0, 2.0, 2.0, False,
+                            np.zeros((1, dim)))
+    every = np.arange(lev.num_cells)
+    assert lowest_det_of(ug, lev.corner, lev.h, every) == best
+    barrier = np.quantile([lowest_det_of(ug, lev.corner, lev.h, every[e:e + 1])
+                           for e in every], 0.2)
+    out = np.empty(lev.num_cells, dtype=np.int64)
+    found = out[:fold_cells(ug, lev.corner, lev.h, barrier, out)]
+    expected = [e for e in every if not lowest_det_of(ug, lev.corner, lev.h, every[e:e + 1])
+                > barrier]
+    assert len(found) and list(found) == expected
+    ug[lev.corner[3, 0], 0] = np.nan
+    assert np.isnan(lowest_det_of(ug, lev.corner, lev.h, every))
+    assert 3 in out[:fold_cells(ug, lev.corner, lev.h, barrier, out)]
+
+
+@pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("amplitude", [0.04, 0.3])
 def test_target_bounds_hold_every_deformed_gauss_point(dim, amplitude):
     """The box of nodes that target_bounds gives (from Phi at the cell corners) holds the
