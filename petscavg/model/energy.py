@@ -315,22 +315,20 @@ class LevelProblem:
         seen = lowest_det_of(ug, lev.corner, lev.h, self._folded[i])
         lowest = self._reduce_folds(seen > barrier, seen)
         if lowest is not None:
-            if want:
-                grad.set(0.0)
-            return ShapeEnergy(np.inf, np.nan, lowest)
+            return self._fold(grad, lowest)
         t0 = time.perf_counter()
         gc = np.zeros((lev.num_ghost, lev.dim)) if want else np.zeros((1, lev.dim))
         wc, corner_det = corner_volume(ug, lev.corner, lev.h, self.omega_nodes[i],
                                        self._corner_weight, self.params.r, self.params.s,
                                        want, gc)
         seconds = time.perf_counter() - t0
-        lowest = self._reduce_folds(wc < np.inf and corner_det > barrier, corner_det)
+        ok = wc < np.inf and corner_det > barrier
+        lowest = self._reduce_folds(ok, corner_det)
         if lowest is not None:
-            out = np.empty(16, dtype=np.int64)
-            self._folded[i] = out[:fold_cells(ug, lev.corner, lev.h, barrier, out)].copy()
-            if want:
-                grad.set(0.0)
-            return ShapeEnergy(np.inf, np.nan, lowest)
+            out = np.empty(16, dtype=np.int64)  # only where this rank's own cells fold
+            count = 0 if ok else fold_cells(ug, lev.corner, lev.h, barrier, out)
+            self._folded[i] = out[:count].copy()
+            return self._fold(grad, lowest)
         vbox, lo, shape = self._box_values(i, ug, V)
         g = np.zeros((lev.num_ghost, lev.dim, 2)) if want else np.zeros((1, lev.dim, 2))
         t0 = time.perf_counter()
@@ -362,6 +360,13 @@ class LevelProblem:
             lev.dav.localToGlobal(loc, grad, addv=PETSc.InsertMode.ADD_VALUES)
             lev.dav.restoreLocalVec(loc)
         return ShapeEnergy(float(w), float(f) / self.eps, float(mindet))
+
+    @staticmethod
+    def _fold(grad: PETSc.Vec | None, lowest: float) -> ShapeEnergy:
+        """The energy of a fold: infinite, with a zero gradient."""
+        if grad is not None:
+            grad.set(0.0)
+        return ShapeEnergy(np.inf, np.nan, lowest)
 
     def _reduce_folds(self, ok: bool, det: float) -> float | None:
         """The smallest det over the ranks if some rank folds (not ok), else None.
