@@ -104,13 +104,15 @@ def configure_lmvm(tao: PETSc.TAO, prefix: str, h0: PETSc.Mat, inverse,
     tao.setLMVMH0(h0)
     passed = _lmvm_matrix_options(prefix)
     defaults = {"tao_ls_type": "armijo", **(defaults or {})}
-    name = "tao_lmvm_mat_lmvm_hist_size"
-    if history is not None and name not in passed:
-        # PETSc 3.18 reads it unprefixed, later versions under the TAO's prefix
-        defaults[name] = str(history)
-        unprefixed = {name: str(history)}
-    else:
-        unprefixed = {}
+    # No scaling of J0 by the history: with a J0 of ours PETSc applies J0 itself (3.18) or
+    # decides on no scaling (later versions), yet a diagonal scaling, PETSc 3.18's default,
+    # keeps 10 vectors per shape and updates them at every step for nothing
+    matrix = {"tao_lmvm_mat_lmvm_scale_type": "none"}
+    if history is not None:
+        matrix["tao_lmvm_mat_lmvm_hist_size"] = str(history)
+    # PETSc 3.18 reads the matrix's options unprefixed, later versions under the TAO's prefix
+    unprefixed = {name: value for name, value in matrix.items() if name not in passed}
+    defaults.update(unprefixed)
     with solver_defaults(prefix, defaults), solver_defaults("", {**passed, **unprefixed}):
         tao.setFromOptions()
         tao.setUp()
