@@ -86,6 +86,7 @@ class Level:
 
         self._mass: Optional[PETSc.Mat] = None
         self._stiffness: Optional[PETSc.Mat] = None
+        self._interpolations: dict = {}  # dof -> (coarse DMDAs, interpolations)
 
     # -----------------------------------------------------------------------------------------
     # numbering
@@ -312,8 +313,30 @@ class Level:
         dm.restoreLocalVec(loc)
         return arr if dof == 1 else arr.reshape(-1, dof)
 
+    def interpolations(self, levels: int, dof: int = 1) -> list:
+        """The interpolations of a multigrid hierarchy of ``levels`` levels below this one,
+        coarsest first: P_k from DMDA coarsening ``k`` to ``k + 1``, as PCMG builds them from
+        the DM.  Built once per level and dof and shared by every multigrid on it (each
+        PCMG given the DM would build its own: about 60 bytes per node in 3D, 100 for the
+        finest interpolation alone).  Collective."""
+        dms, mats = self._interpolations.get(dof, ([], []))
+        if len(mats) < levels - 1:
+            for obj in dms + mats:
+                obj.destroy()
+            dms = [self.da if dof == 1 else self.dav]
+            for _ in range(levels - 1):
+                dms.insert(0, dms[0].coarsen())
+            mats = [dms[k].createInterpolation(dms[k + 1])[0] for k in range(levels - 1)]
+            dms = dms[:-1]  # the level's own DMDA is not the cache's to destroy
+            self._interpolations[dof] = (dms, mats)
+        return mats[len(mats) - (levels - 1):]
+
     def destroy(self) -> None:
         """Destroy the level's DMDAs and matrices (the level owns its DMDAs).  Collective."""
+        for dms, mats in self._interpolations.values():
+            for obj in dms + mats:
+                obj.destroy()
+        self._interpolations = {}
         for obj in (self._mass, self._stiffness, self.dav, self.da):
             if obj is not None:
                 obj.destroy()

@@ -3,15 +3,14 @@
 The metric (Psi1, Psi2)_sigma = (Psi1, Psi2)_L2 + sigma^2/2 (D Psi1, D Psi2)_L2 has the matrix
 R = M + sigma^2/2 K on each displacement component.  The Riesz map turns the derivative (a dual
 vector) into the gradient (a displacement): solve R g = dE.  KSP prefix ``riesz_``; by default a
-single multigrid V-cycle (the paper: enough) with PCMG on the DMDA hierarchy and Galerkin coarse
-operators (the DM is used for the hierarchy only).
+single multigrid V-cycle (the paper: enough) with PCMG and Galerkin coarse operators on the
+level's DMDA hierarchy (its interpolations, shared by every V-cycle on the level).
 """
 
 from __future__ import annotations
 
 from petsc4py import PETSc
 
-from .. import compat
 from ..grid.level import Level
 from .checks import check_ksp
 from .defaults import solver_defaults
@@ -37,7 +36,7 @@ class RieszMap:
             # scale R + M[m] + K[s]: the metric plus a model (m, s) of the energy's Hessian
             m, s = model
             self.scalar = level.weighted_operator(scale + m, scale * 0.5 * sigma**2 + s)
-        self.ksp = _vcycle(self.prefix, self.scalar, level.da, level.level - coarsest + 1)
+        self.ksp = _vcycle(self.prefix, self.scalar, level, level.level - coarsest + 1)
         self._in = level.da.createGlobalVec()
         self._out = level.da.createGlobalVec()
         # the dof-d operator as a matrix (for TAO's initial Hessian), applied per component
@@ -77,9 +76,10 @@ class RieszMap:
 DAMPING = {2: "0.6", 3: "0.4"}  # the smoothers' Richardson scale (_vcycle)
 
 
-def _vcycle(prefix: str, operator: PETSc.Mat, dm: PETSc.DM, levels: int,
+def _vcycle(prefix: str, operator: PETSc.Mat, level: Level, levels: int, dof: int = 1,
             smoother: str = "jacobi") -> PETSc.KSP:
-    """One multigrid V-cycle for ``operator`` on the hierarchy of ``dm``.  Collective.
+    """One multigrid V-cycle for ``operator`` (on dof-``dof`` fields of ``level``) with the
+    level's shared interpolations (:meth:`Level.interpolations`).  Collective.
 
     Galerkin coarse operators have no petsc4py setter, and the smoothers of the levels exist
     only once PCMG is set up: defaults as options.  Smoothers that do not depend on the
@@ -94,17 +94,18 @@ def _vcycle(prefix: str, operator: PETSc.Mat, dm: PETSc.DM, levels: int,
     ksp = PETSc.KSP().create(comm=operator.getComm())
     ksp.setOptionsPrefix(prefix)
     ksp.setOperators(operator)
-    ksp.setDM(dm)
-    compat.set_dm_inactive(ksp)
     ksp.setType("preonly")
     pc = ksp.getPC()
     pc.setType("mg")
     pc.setMGLevels(max(1, levels))
     with solver_defaults(prefix, {"pc_mg_galerkin": "both",
                                   "mg_levels_ksp_type": "richardson",
-                                  "mg_levels_ksp_richardson_scale": DAMPING[dm.getDim()],
+                                  "mg_levels_ksp_richardson_scale": DAMPING[level.dim],
                                   "mg_levels_pc_type": smoother}):
         ksp.setFromOptions()
+        # after the options: -<prefix>pc_mg_levels may have changed the number of levels
+        for k, interpolation in enumerate(level.interpolations(pc.getMGLevels(), dof)):
+            pc.setMGInterpolation(k + 1, interpolation)
         ksp.setUp()
     return ksp
 
@@ -132,7 +133,7 @@ class CoupledModel:
                 level.add_weighted(A, w * g[..., k] * g[..., m], 0.0, dof=d, block=(k, m))
         A.assemble()
         self.matrix = A
-        self.ksp = _vcycle(self.prefix, A, level.dav, level.level - coarsest + 1,
+        self.ksp = _vcycle(self.prefix, A, level, level.level - coarsest + 1, dof=d,
                            smoother="pbjacobi")
 
     def apply(self, dual: PETSc.Vec, primal: PETSc.Vec) -> None:
@@ -169,8 +170,8 @@ class TangentModel(CoupledModel):
         self.matrix = level.dav.createMat()
         level.add_weighted(self.matrix, *self._weights, dof=level.dim)
         self.matrix.assemble()  # the model goes in at update
-        self.ksp = _vcycle(self.prefix, self.matrix, level.dav, level.level - coarsest + 1,
-                           smoother="pbjacobi")
+        self.ksp = _vcycle(self.prefix, self.matrix, level, level.level - coarsest + 1,
+                           dof=level.dim, smoother="pbjacobi")
 
     def update(self, parts) -> None:
         """The metric plus the coupled stencil of the model, given as (lo, shape, stencil)
