@@ -14,9 +14,12 @@ from petsc4py import PETSc
 
 from problems import small_problem
 
+from petscavg import compat
 from petscavg.grid.level import create_hierarchy
 from petscavg.solvers.deformation import DeformationSolver
-from petscavg.solvers.riesz import RieszMap, RieszPC
+from petscavg.solvers.defaults import solver_defaults
+from petscavg.solvers.phasefield import PhaseFieldSolver
+from petscavg.solvers.riesz import DAMPING, RieszMap, RieszPC
 
 SIGMA = 0.05  # the default -sigma
 
@@ -144,6 +147,74 @@ def test_multigrid_levels_and_galerkin_coarse_operator(dim, level, coarsest):
     lev.destroy()
 
 
+def _dm_vcycle(operator: PETSc.Mat, dm: PETSc.DM, levels: int) -> PETSc.KSP:
+    """The V-cycle as PCMG builds it from the DM (its own coarse DMDAs and interpolations),
+    with the defaults of ``riesz._vcycle``: the reference for the shared hierarchy."""
+    ksp = PETSc.KSP().create(comm=operator.getComm())
+    ksp.setOptionsPrefix("reference_")
+    ksp.setOperators(operator)
+    ksp.setDM(dm)
+    try:
+        ksp.setDMActive(False)
+    except TypeError:  # newer petsc4py: setDMActive(flag, which)
+        ksp.setDMActive(False, PETSc.KSP.DMActive.ALL)
+    ksp.setType("preonly")
+    pc = ksp.getPC()
+    pc.setType("mg")
+    pc.setMGLevels(levels)
+    with solver_defaults("reference_", {"pc_mg_galerkin": "both",
+                                        "mg_levels_ksp_type": "richardson",
+                                        "mg_levels_ksp_richardson_scale": DAMPING[dm.getDim()],
+                                        "mg_levels_pc_type": "jacobi"}):
+        ksp.setFromOptions()
+        ksp.setUp()
+    return ksp
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim, level, user_levels", [(2, 5, None), (3, 4, None), (2, 5, 3)])
+def test_v_cycles_share_the_levels_interpolations_and_match_the_dm_hierarchy(
+        dim, level, user_levels):
+    """Every V-cycle on a level uses the level's one set of interpolations (the same
+    matrices, not copies), which are those PCMG builds from the DM: a V-cycle gives the
+    same numbers bit for bit as PCMG given the DM.  A user's -riesz_pc_mg_levels is
+    honoured (the hierarchy then has that many levels)."""
+    opts = PETSc.Options()
+    if user_levels is not None:
+        opts["riesz_pc_mg_levels"] = user_levels
+    lev = create_hierarchy(PETSc.COMM_WORLD, dim, level, level)[0]
+    try:
+        metric = RieszMap(lev, SIGMA)
+        model = RieszMap(lev, SIGMA, model=(2.0, 0.3))
+    finally:
+        if user_levels is not None:
+            del opts["riesz_pc_mg_levels"]
+    levels = user_levels or level - 1
+    shared = lev.interpolations(levels)
+    assert len(shared) == levels - 1
+    b = dual_vector(lev)
+    b0 = lev.da.createGlobalVec()
+    b.strideGather(0, b0)
+    for riesz in (metric, model):
+        pc = riesz.ksp.getPC()
+        assert pc.getMGLevels() == levels
+        for k in range(1, levels):
+            assert pc.getMGInterpolation(k).handle == shared[k - 1].handle
+        reference = _dm_vcycle(riesz.scalar, lev.da, levels)
+        for k in range(1, levels):  # the DM's own interpolations: equal, but not the same
+            P = reference.getPC().getMGInterpolation(k)
+            assert P.handle != shared[k - 1].handle and P.equal(shared[k - 1])
+        ours, theirs = b0.duplicate(), b0.duplicate()
+        riesz.ksp.solve(b0, ours)
+        reference.solve(b0, theirs)
+        assert np.array_equal(ours.getArray(), theirs.getArray())
+        for obj in (reference, ours, theirs):
+            obj.destroy()
+    for obj in (b, b0, metric, model):
+        obj.destroy()
+    lev.destroy()
+
+
 def test_user_options_win_over_the_defaults_and_stay():
     """An option the user gave is used (not the default) and is not removed."""
     opts = PETSc.Options()
@@ -182,6 +253,51 @@ def test_lmvm_initial_hessian_applies_the_riesz_map():
     through_tao.axpy(-1.0, direct)
     assert through_tao.norm() <= 1e-12 * direct.norm()
     for obj in (b, through_tao, direct, solver, riesz, problem):
+        obj.destroy()
+    lev.destroy()
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim", [2, 3])
+def test_lmvm_without_the_diagonal_scaling_takes_the_same_steps(dim):
+    """TAO LMVM with our J0 never applies PETSc's scaling of J0, so the descent keeps none
+    (PETSc 3.18's default, a diagonal one, holds 10 vectors per shape): three descents of a
+    shape give the same deformation bit for bit as with the diagonal or the scalar scaling
+    asked for (an option the LMVM matrix read)."""
+    problem, lev, params = small_problem(dim, 4)
+    riesz = RieszMap(lev, params.sigma)
+    # the optimal V of the undeformed shapes: shape 0 is not at its optimum there
+    zeros = [lev.dav.createGlobalVec() for _ in range(2)]
+    for z in zeros:
+        z.set(0.0)
+    V = lev.da.createGlobalVec()
+    V.set(1.0)
+    vsolver = PhaseFieldSolver(problem, params.average_boundary)
+    vsolver.solve(zeros, V)
+    opts = PETSc.Options()
+    name = "phi_tao_lmvm_mat_lmvm_scale_type"
+    results = []
+    for scale in (None, "diagonal", "scalar"):
+        if scale is not None:
+            opts[name] = scale
+        try:
+            solver = DeformationSolver(problem, riesz, 2, "lmvm", "elastic")
+            if scale is not None:
+                assert compat.never_used([name]) == []
+        finally:
+            if scale is not None:
+                del opts[name]
+        u = lev.dav.createGlobalVec()
+        u.set(0.0)
+        for _ in range(3):
+            solver.descend(0, u, V)
+        results.append(u.getArray().copy())
+        assert np.abs(results[-1]).max() > 0.0
+        u.destroy()
+        solver.destroy()
+    assert np.array_equal(results[0], results[1])
+    assert np.array_equal(results[0], results[2])
+    for obj in (*zeros, V, vsolver, riesz, problem):
         obj.destroy()
     lev.destroy()
 

@@ -106,7 +106,7 @@ def configure_lmvm(tao: PETSc.TAO, prefix: str, h0: PETSc.Mat, inverse,
     defaults = {"tao_ls_type": "armijo", **(defaults or {})}
     # No scaling of J0 by the history: with a J0 of ours PETSc applies J0 itself (3.18) or
     # decides on no scaling (later versions), yet a diagonal scaling, PETSc 3.18's default,
-    # keeps 10 vectors per shape and updates them at every step for nothing
+    # keeps 10 vectors of a shape's size (the same steps without: tests/test_riesz.py)
     matrix = {"tao_lmvm_mat_lmvm_scale_type": "none"}
     if history is not None:
         matrix["tao_lmvm_mat_lmvm_hist_size"] = str(history)
