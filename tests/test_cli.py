@@ -522,16 +522,19 @@ def test_memory_estimate_reproduces_the_calibration():
     each, by less than a quarter (the 4 ranks' point: by less than 40 %)."""
     from petscavg.inputs.memory import estimate_mb
 
-    # (dim, level, ranks, shapes): MB
+    # (dim, level, ranks, shapes): MB; 3D: KiTS19 kidneys (petscavg/inputs/memory.py)
     measured = {(2, 7, 1, 2): 296, (2, 8, 1, 2): 482, (2, 8, 2, 2): 396, (2, 9, 1, 2): 1193,
                 (2, 7, 1, 4): 333,
-                (3, 6, 1, 1): 1138, (3, 6, 1, 3): 1968, (3, 6, 1, 5): 2767,
-                (3, 6, 2, 3): 1406, (3, 6, 2, 5): 1923, (3, 7, 1, 3): 13882,
-                (3, 7, 2, 3): 9296}
+                (3, 6, 1, 1): 1012, (3, 6, 1, 3): 1552, (3, 6, 1, 5): 2090,
+                (3, 6, 2, 3): 1166, (3, 6, 2, 5): 1560, (3, 5, 1, 5): 501,
+                (3, 7, 2, 5): 10346}
     for (dim, level, ranks, shapes), mb in measured.items():
         estimate = estimate_mb(level, dim, shapes, ranks)
         assert mb <= estimate <= 1.25 * mb, (dim, level, ranks, shapes, estimate, mb)
-    assert 845 <= estimate_mb(6, 3, 3, 4) <= 1.4 * 845
+    assert 744 <= estimate_mb(6, 3, 3, 4) <= 1.4 * 744
+    # three generated cylinders: 1546 MB at 65^3 on 1 rank, 7318 at 129^3 on 2
+    assert 1546 <= estimate_mb(6, 3, 3, 1) <= 1.25 * 1546
+    assert 7318 <= estimate_mb(7, 3, 3, 2) <= 1.25 * 7318
     assert estimate_mb(8, 2, 4, 1) > estimate_mb(8, 2, 2, 1) > estimate_mb(8, 2, 2, 2)
 
 

@@ -10,18 +10,20 @@ a_d + b_d n bytes per node are distributed over the ranks (the vectors and matri
 level, the TAO and multigrid work vectors, the per-shape fields); r_d n bytes per node do not
 shrink with the ranks in the fit (the inputs do: rank 0 reads them and every rank keeps only
 the block of each signed distance its nodes need, so this is what the fit could not tell
-from overheads; on 3 cylinders at 65^3 with 2 alternations per level the measured peak was
-2078, 1368/1311 and 824/799/801/782 MiB on 1, 2 and 4 ranks, against estimates of 2298,
-1552 and 1178).
+from overheads; on 3 KiTS19 kidneys at 65^3 with 3 alternations on one level the measured
+peak was 1552, 1166/1132 and 744/716/718/701 MiB on 1, 2 and 4 ranks, against estimates of
+1670, 1211 and 982).
 
-The 3D constants were fitted again (least squares, then rounded up) once the kernels took
-their inputs as nodal fields and the models were assembled in one pass: cylinders with
-``-max_it 2`` or 3 on one level, peak MiB per rank (largest rank) at 65^3 with 1, 3 and 5
-shapes on 1 rank 1138, 1968, 2767, with 3 and 5 shapes on 2 ranks 1406, 1923, with 3 on 4
-ranks 845; at 129^3 with 3 shapes on 1 and 2 ranks 13882 and 9296.  The fit gave
-a, b, r = 2083, 821, 705 (within 5 % of every point but the 4 ranks', 30 % above it).  The
-2D constants are those of the earlier fit (an estimate above what the leaner kernels
-need).
+The 3D constants were fitted again (least squares, then rounded up) once TAO LMVM kept no
+scaling of its J0 (10 vectors per shape fewer) and the V-cycles of a level shared its
+interpolations: KiTS19 left kidneys (``scripts/bench``'s) with ``-max_it 3`` on one level,
+the peak MiB per rank (largest rank, the run's own ``peak_memory_mb_per_rank``) at 65^3
+with 1, 3 and 5 shapes on 1 rank 1012, 1552, 2090, with 3 and 5 on 2 ranks 1166, 1560,
+at 33^3 with 5 on 1 rank 501, at 129^3 with 5 on 2 ranks 10346.  The fit gave a, b, r =
+1866, 467, 586 (within 2 % of every point); rounded up to 2000, 500, 640 the estimate
+lies 3-10 % above each.  (Before those two changes: a, b, r = 2200, 900, 750, fitted on
+generated cylinders.)  The 2D constants are those of the earlier fit (an estimate above
+what the leaner kernels need).
 
 The constants were measured (peak RSS, ``/usr/bin/time -v``) on the generated bars and cylinders
 with Debian's PETSc 3.18 and the descent with the elastic initial Hessian (``-h0 elastic``),
@@ -57,7 +59,7 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".vtk", ".vtu", ".msh", ".mesh"
 # B (MB)
 BASE_MB = 250.0
 # bytes per node of the finest level: a_d, b_d (distributed), r_d (on every rank), per d
-PER_NODE = {2: (1800.0, 720.0, 650.0), 3: (2200.0, 900.0, 750.0)}
+PER_NODE = {2: (1800.0, 720.0, 650.0), 3: (2000.0, 500.0, 640.0)}
 # t_d: bytes per node and shape of the tangent model (3D: 2 KiTS19 kidneys at 33^3 on 2
 # ranks, 645/607 MiB peak against 429/380 with -h0 elastic: 6.3 kB per node and shape)
 TANGENT_PER_NODE = {2: 1600.0, 3: 6500.0}
