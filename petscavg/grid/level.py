@@ -316,9 +316,10 @@ class Level:
     def interpolations(self, levels: int, dof: int = 1) -> list:
         """The interpolations of a multigrid hierarchy of ``levels`` levels below this one,
         coarsest first: P_k from DMDA coarsening ``k`` to ``k + 1``, as PCMG builds them from
-        the DM.  Built once per level and dof and shared by every multigrid on it (each
-        PCMG given the DM would build its own: about 60 bytes per node in 3D, 100 for the
-        finest interpolation alone).  Collective."""
+        the DM.  Built once per level and dof and shared by every multigrid on it (a PCMG
+        given the DM builds its own: about 60 bytes per node and V-cycle in 3D, measured).
+        A longer hierarchy asked for later replaces the cache; the V-cycles that hold the
+        old matrices keep them.  Collective."""
         dms, mats = self._interpolations.get(dof, ([], []))
         if len(mats) < levels - 1:
             for obj in dms + mats:
