@@ -255,3 +255,76 @@ def test_tangent_options_refused_in_one_line(tmp_path, args, text):
     result = run_cli([*args, "-level", "5", "-outdir", str(tmp_path)], timeout=120)
     assert result.returncode == 2
     assert result.stderr.count("petscavg: error:") == 1 and text in result.stderr, result.stderr
+
+
+def _dominated_cells_stencil(lev, weight=1e8, seed=0):
+    """The coupled stencil of weight z z^T on every other cell (in each direction), z_a =
+    T grad phi_a at the cell's centre for a random T per cell: one rank-one term dominating
+    each of those cells and its nodes, as a3 Gamma''(det) cof F (x) cof F does at a Gauss
+    point near det = 0.  The same on any partition."""
+    d = lev.dim
+    lo, shape = lev.cell_box()
+    cells = lev.cell_index
+    cell_row, corner_row, offset = stencil_layout(cells, lo, shape)
+    cs = np.array([[(a >> k) & 1 for k in range(d)] for a in range(2**d)], dtype=float)
+    grad = (2.0 * cs - 1.0) * 0.5 ** (d - 1) / lev.h  # grad phi_a at the cell's centre
+    n = lev.n - 1
+    flat = (cells * n ** np.arange(d)).sum(axis=1)
+    T = np.random.default_rng(seed).standard_normal((n**d, d, d))[flat]
+    z = np.einsum("eki,ai->eak", T, grad)
+    dominated = np.all(cells % 2 == 0, axis=1).astype(float)
+    Ke = weight * np.einsum("e,eak,ebm->eabkm", dominated, z, z)
+    stencil = np.zeros((int(np.prod(shape)), 3**d, d, d))
+    rows = cell_row[:, None, None] + corner_row[None, :, None] + 0 * offset[None]
+    np.add.at(stencil, (rows, np.broadcast_to(offset, rows.shape)), Ke)
+    return [(lo, shape, stencil)]
+
+
+def _contraction(model, lev, sweeps=40):
+    """The spectral radius of I - B A (A the model, B its V-cycle) by power iteration."""
+    x = lev.dav.createGlobalVec()
+    x.setArray(np.random.default_rng(1 + lev.comm.rank).standard_normal(x.getLocalSize()))
+    ax, bax = x.duplicate(), x.duplicate()
+    rho = 0.0
+    for _ in range(sweeps):
+        x.scale(1.0 / x.norm())
+        model.mult(x, ax)
+        model.apply(ax, bax)
+        x.axpy(-1.0, bax)
+        rho = x.norm()
+    for vec in (x, ax, bax):
+        vec.destroy()
+    return rho
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("d", [2, 3])
+def test_tangent_v_cycle_contracts_where_one_rank_one_term_dominates_cells(d):
+    """With point-block Jacobi, lambda_max(D^-1 A) reaches 2^d where one rank-one term
+    dominates a cell: the smoothers' damping SAFE_DAMPING (1.9 / 2^d) keeps the model's
+    V-cycle contracting (so H^-1 positive definite); the damping of the metric's V-cycles
+    (0.6, 0.4) does not (measured on a KiTS19 kidney at det 0.018 on 65^3: rho 64, and
+    g^T H^-1 g < 0, so every line search of that shape failed)."""
+    from petscavg.solvers.riesz import DAMPING, SAFE_DAMPING, TangentModel
+
+    lev = create_hierarchy(PETSc.COMM_WORLD, d, 2, 4 if d == 3 else 5)[-1]
+    parts = _dominated_cells_stencil(lev)
+    rho = {}
+    for name, damping in (("safe", None), ("metric's", DAMPING[d])):
+        opts = PETSc.Options()
+        if damping is not None:
+            opts["riesz_mg_levels_ksp_richardson_scale"] = damping
+        try:
+            model = TangentModel(lev, 0.05, 1.0)
+        finally:
+            if damping is not None:
+                opts.delValue("riesz_mg_levels_ksp_richardson_scale")
+        model.update(iter(parts))
+        rho[name] = _contraction(model, lev)
+        model.destroy()
+    lev.destroy()
+    assert float(SAFE_DAMPING[d]) * 2**d < 2.0
+    # at most 1: the modes of the dominated cells across z are the weak ones, which the
+    # V-cycle reduces slowly (measured 1 + 2e-5 in 2D, from roundoff with entries 1e8 apart)
+    assert rho["safe"] <= 1.0 + 1e-3, rho
+    assert rho["metric's"] > 2.0, rho  # the test sees the failure it guards against

@@ -49,6 +49,7 @@ from petsc4py import PETSc
 from .. import compat
 from ..model.energy import LevelProblem
 from ..errors import ConvergenceError
+from ..profiling import event
 from .defaults import solver_defaults
 from .riesz import CoupledModel, RieszMap, RieszPC, TangentModel
 
@@ -273,7 +274,9 @@ class DeformationSolver:
         """A few descent steps for shape i from u (updated in place).  Collective."""
         self.current, self.V = i, V
         if self.renew_every and (self._stale[i] or self.descents[i] % self.renew_every == 0):
+            event("h0-renew").begin()
             self.h0[i].update(self.problem.tangent_stencil(i, u, V))
+            event("h0-renew").end()
             self._stale[i] = False
         if not math.isfinite(self.tau[i]):
             self.tau[i] = self._initial_tau(i, u, V)

@@ -74,10 +74,19 @@ class RieszMap:
 
 
 DAMPING = {2: "0.6", 3: "0.4"}  # the smoothers' Richardson scale (_vcycle)
+# ... and the scale that keeps the smoother contracting for any operator assembled from
+# positive semidefinite element matrices (the models at the current deformation): with
+# (point-block) Jacobi, lambda_max(D^-1 A) <= max_e lambda_max(D_e^-1 A_e) <= 2^d, the nodes
+# of a cell, reached where one Gauss point's rank-one term dominates a cell (the volume
+# term a3 Gamma''(det) cof F (x) cof F near det = 0).  So 1.9 / 2^d; the Galerkin coarse
+# operators keep the bound (a fine cell lies in one coarse cell).  With 0.4 the tangent
+# model's V-cycle was no longer positive: g^T H^-1 g < 0 for a kidney at det 0.018 on 65^3,
+# TAO fell back to the unpreconditioned gradient and every line search failed.
+SAFE_DAMPING = {2: "0.475", 3: "0.2375"}
 
 
 def _vcycle(prefix: str, operator: PETSc.Mat, level: Level, levels: int, dof: int = 1,
-            smoother: str = "jacobi") -> PETSc.KSP:
+            smoother: str = "jacobi", damping: dict = DAMPING) -> PETSc.KSP:
     """One multigrid V-cycle for ``operator`` (on dof-``dof`` fields of ``level``) with the
     level's shared interpolations (:meth:`Level.interpolations`).  Collective.
 
@@ -90,7 +99,8 @@ def _vcycle(prefix: str, operator: PETSc.Mat, level: Level, levels: int, dof: in
     eigenvalue of D^-1 M for the Q1 mass matrix is 9/4 on squares and 27/8 on cubes, so
     0.6 in 2D and 0.4 in 3D (both 1.35 < 2).  With 0.6 in 3D the smoother diverges on
     those modes and the V-cycle of the tangent model gave the kidneys' line searches no
-    descent."""
+    descent.  ``damping`` = SAFE_DAMPING for the models at the current deformation,
+    whose largest eigenvalue is bounded only by the number of a cell's nodes."""
     ksp = PETSc.KSP().create(comm=operator.getComm())
     ksp.setOptionsPrefix(prefix)
     ksp.setOperators(operator)
@@ -100,7 +110,7 @@ def _vcycle(prefix: str, operator: PETSc.Mat, level: Level, levels: int, dof: in
     pc.setMGLevels(max(1, levels))
     with solver_defaults(prefix, {"pc_mg_galerkin": "both",
                                   "mg_levels_ksp_type": "richardson",
-                                  "mg_levels_ksp_richardson_scale": DAMPING[level.dim],
+                                  "mg_levels_ksp_richardson_scale": damping[level.dim],
                                   "mg_levels_pc_type": smoother}):
         ksp.setFromOptions()
         # after the options: -<prefix>pc_mg_levels may have changed the number of levels
@@ -171,7 +181,7 @@ class TangentModel(CoupledModel):
         level.add_weighted(self.matrix, *self._weights, dof=level.dim)
         self.matrix.assemble()  # the model goes in at update
         self.ksp = _vcycle(self.prefix, self.matrix, level, level.level - coarsest + 1,
-                           dof=level.dim, smoother="pbjacobi")
+                           dof=level.dim, smoother="pbjacobi", damping=SAFE_DAMPING)
 
     def update(self, parts) -> None:
         """The metric plus the coupled stencil of the model, given as (lo, shape, stencil)
