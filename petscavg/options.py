@@ -67,8 +67,8 @@ OPTIONS = [
      "grad v_i grad v_i^T), metric (the H1 metric R of (7.4), the paper's) or auto: tangent "
      "in 2D, elastic in 3D and with -descent reduced"),
     ("h0_scale", float, 1.0, "weight of the metric R in -h0 tangent, elastic and anisotropic"),
-    ("h0_renew", int, 4, "-h0 tangent: alternations between renewals of the model (also "
-     "renewed after each checkpoint)"),
+    ("h0_renew", int, 0, "-h0 tangent: alternations between renewals of the model (also "
+     "renewed after each checkpoint); 0: 4 in 2D, 20 in 3D"),
     ("stop", str, "gradient", "stopping test of a level: gradient (-gtol and -ftol) or change "
      "(the paper's: the change of (V, Phi_i) below -threshold twice)"),
     ("gtol", float, 1e-2, "converged when sqrt(g^T R^-1 g) of dE/du at the optimal V has fallen "
@@ -207,6 +207,18 @@ class Parameters:
             return self.h0
         return "tangent" if dim == 2 and self.descent != "reduced" else "elastic"
 
+    def h0_renew_for(self, dim: int) -> int:
+        """Alternations between renewals of the tangent model, with 0 resolved: 4 in 2D,
+        20 in 3D.  Measured with -h0 tangent on two KiTS19 kidneys (2 ranks): at 33^3
+        (-level 5) every 4, 8, 16, 32 alternations converged in 122, 101, 90, 82 (55.1, 39.3,
+        30.8, 26.6 s), at the same energy and Dice; on 65^3 (levels 5 and 6) every 20 took
+        524.6 s against 929.6 s to the 200-alternation cap, to about the same energy
+        (8.4815e6 against 8.4763e6).  In 2D every 20 was faster but left apple-1,2's level
+        6 at the cap, which every 4 converges."""
+        if self.h0_renew:
+            return self.h0_renew
+        return 4 if dim == 2 else 20
+
     def weights_for(self, n: int) -> list[float]:
         """Per-shape weights lambda_i, normalised to sum 1 (default 1/n)."""
         return parse_weights(self.weights, n)
@@ -281,8 +293,9 @@ class Parameters:
         if self.h0 == "tangent" and self.descent == "reduced":
             raise UserError("-h0 tangent is renewed between the alternations of -descent lmvm "
                             "or sd; -descent reduced takes elastic, anisotropic or metric")
-        if self.h0_renew < 1:
-            raise UserError(f"-h0_renew {self.h0_renew}: must be at least 1")
+        if self.h0_renew < 0:
+            raise UserError(f"-h0_renew {self.h0_renew}: must be at least 1 (or 0: the "
+                            "default of the dimension)")
         if not self.h0_scale > 0:
             raise UserError(f"-h0_scale {self.h0_scale}: must be positive")
         if self.stop not in ("gradient", "change"):

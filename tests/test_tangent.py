@@ -249,7 +249,7 @@ def test_tangent_model_descends_in_3d_with_a_contracting_smoother(tmp_path):
 
 @pytest.mark.parametrize("args, text", [
     (["-h0", "tangent", "-descent", "reduced"], "-descent reduced takes"),
-    (["-h0_renew", "0"], "-h0_renew 0: must be at least 1"),
+    (["-h0_renew", "-1"], "-h0_renew -1: must be at least 1"),
 ])
 def test_tangent_options_refused_in_one_line(tmp_path, args, text):
     result = run_cli([*args, "-level", "5", "-outdir", str(tmp_path)], timeout=120)

@@ -274,7 +274,8 @@ class Averager:
                 problem.destroy()
             return V, us, inputs, masks, summary
         descent = DeformationSolver(problem, riesz, prm.descent_steps, prm.descent,
-                                    prm.h0_for(level.dim), prm.h0_scale, prm.h0_renew)
+                                    prm.h0_for(level.dim), prm.h0_scale,
+                                    prm.h0_renew_for(level.dim))
         joint = None
         if prm.joint:
             joint = JointSegmentation(problem, self.shapes, inputs, masks, prm, eps)
