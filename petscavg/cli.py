@@ -230,8 +230,9 @@ def check_options(comm) -> list[str]:
     try:
         listed = solver_option_names(comm)
     except Exception:  # noqa: BLE001 - no list: the solver options are asked about at the end
-        log.warning("petscavg: warning: the solvers' options could not be listed; unknown "
-                    "solver options are reported at the end")
+        if comm.getRank() == 0:  # every rank gets here (the solvers' set-up is collective)
+            log.warning("petscavg: warning: the solvers' options could not be listed; "
+                        "unknown solver options are reported at the end")
         listed = None
     errors, unverified = check_option_names(names, listed)
     if errors:

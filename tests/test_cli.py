@@ -45,12 +45,16 @@ def test_partial_names_are_what_the_check_looks_for(tmp_path):
     (["-shapes", "bar:abc"], "angle must be a number"),
     (["-shapes", "blob:3"], "no such file"),
     (["-descent", "newton"], "-descent newton"),
+    # a solver option PETSc refuses when it sets the solver up: its message, no traceback
+    (["-riesz_mg_levels_ksp_type", "chebyshev", "-riesz_mg_levels_ksp_chebyshev_esteig_noisy",
+      "0"], "-riesz_ solver cannot be set up with these options: Chebyshev must use a noisy"),
 ])
 def test_bad_input_one_line_per_run(tmp_path, ranks, args, message):
     result = run_cli(["-outdir", str(tmp_path / "out"), *args], ranks=ranks, timeout=120)
     assert result.returncode == 2
     lines = [ln for ln in result.stderr.splitlines() if ln.startswith("petscavg: error:")]
     assert len(lines) == 1, result.stderr  # rank 0 only
+    assert result.stderr.count("petscavg: warning:") <= 1, result.stderr
     assert all(message in ln for ln in lines), lines
     assert "Traceback" not in result.stderr
     assert not (tmp_path / "out" / "summary.json").exists()

@@ -50,6 +50,7 @@ from .. import compat
 from ..model.energy import LevelProblem
 from ..errors import ConvergenceError
 from ..profiling import event
+from .checks import set_up
 from .defaults import solver_defaults
 from .riesz import CoupledModel, RieszMap, RieszPC, TangentModel
 
@@ -116,7 +117,7 @@ def configure_lmvm(tao: PETSc.TAO, prefix: str, h0: PETSc.Mat, inverse,
     defaults.update(unprefixed)
     with solver_defaults(prefix, defaults), solver_defaults("", {**passed, **unprefixed}):
         tao.setFromOptions()
-        tao.setUp()
+        set_up(tao, prefix)
         _mark_read(prefix, passed)
     ksp = tao.getLMVMH0KSP()
     ksp.setType("preonly")

@@ -12,7 +12,7 @@ from __future__ import annotations
 from petsc4py import PETSc
 
 from ..grid.level import Level
-from .checks import check_ksp
+from .checks import check_ksp, set_up
 from .defaults import solver_defaults
 
 
@@ -116,7 +116,7 @@ def _vcycle(prefix: str, operator: PETSc.Mat, level: Level, levels: int, dof: in
         # after the options: -<prefix>pc_mg_levels may have changed the number of levels
         for k, interpolation in enumerate(level.interpolations(pc.getMGLevels(), dof)):
             pc.setMGInterpolation(k + 1, interpolation)
-        ksp.setUp()
+        set_up(ksp, prefix)
     return ksp
 
 
