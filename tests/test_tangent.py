@@ -13,6 +13,7 @@ from petsc4py import PETSc
 from petscavg.grid.level import create_hierarchy
 from petscavg.kernels.elasticity import cofactor, stress, tangent_model
 from petscavg.kernels.fem import stencil_layout, weighted_stencil
+from petscavg.kernels.quadrature import corners
 from petscavg.kernels.tangent import coupled_stencil
 
 from conftest import REPO, SHARED_DATA
@@ -266,8 +267,7 @@ def _dominated_cells_stencil(lev, weight=1e8, seed=0):
     lo, shape = lev.cell_box()
     cells = lev.cell_index
     cell_row, corner_row, offset = stencil_layout(cells, lo, shape)
-    cs = np.array([[(a >> k) & 1 for k in range(d)] for a in range(2**d)], dtype=float)
-    grad = (2.0 * cs - 1.0) * 0.5 ** (d - 1) / lev.h  # grad phi_a at the cell's centre
+    grad = (2.0 * corners(d) - 1.0) * 0.5 ** (d - 1) / lev.h  # grad phi_a at the centre
     n = lev.n - 1
     flat = (cells * n ** np.arange(d)).sum(axis=1)
     T = np.random.default_rng(seed).standard_normal((n**d, d, d))[flat]

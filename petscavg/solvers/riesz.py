@@ -80,8 +80,8 @@ DAMPING = {2: "0.6", 3: "0.4"}  # the smoothers' Richardson scale (_vcycle)
 # of a cell, reached where one Gauss point's rank-one term dominates a cell (the volume
 # term a3 Gamma''(det) cof F (x) cof F near det = 0).  So 1.9 / 2^d; the Galerkin coarse
 # operators keep the bound (a fine cell lies in one coarse cell).  With 0.4 the tangent
-# model's V-cycle was no longer positive: g^T H^-1 g < 0 for a kidney at det 0.018 on 65^3,
-# TAO fell back to the unpreconditioned gradient and every line search failed.
+# model's V-cycle diverged (rho(I - BA) = 64 for a kidney at det 0.018 on 65^3), g^T H^-1 g
+# was negative there, and every line search of that kidney failed.
 SAFE_DAMPING = {2: "0.475", 3: "0.2375"}
 
 
