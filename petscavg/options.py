@@ -69,6 +69,9 @@ OPTIONS = [
     ("h0_scale", float, 1.0, "weight of the metric R in -h0 tangent, elastic and anisotropic"),
     ("h0_renew", int, 0, "-h0 tangent: alternations between renewals of the model (also "
      "renewed after each checkpoint); 0: 4 in 2D, 20 in 3D"),
+    ("det_floor", float, -1.0, "a trial step of a shape's descent whose smallest det D Phi "
+     "falls below this fraction of the smallest det where the descent started is rejected "
+     "like a fold (0: none; -1: 0.75 with -h0 elastic and anisotropic, none otherwise)"),
     ("stop", str, "gradient", "stopping test of a level: gradient (-gtol and -ftol) or change "
      "(the paper's: the change of (V, Phi_i) below -threshold twice)"),
     ("gtol", float, 1e-2, "converged when sqrt(g^T R^-1 g) of dE/du at the optimal V has fallen "
@@ -129,6 +132,17 @@ OPTIONS = [
 
 _D = {name: default for name, _, default, _ in OPTIONS}
 
+# -det_floor's default with the models at the identity (Parameters.det_floor_for).  Two
+# KiTS19 kidneys, default levels 5 and 6, -h0 elastic, 2 ranks, one run after the other: to
+# the 200-alternation cap on level 6 either way, energy 8.5233e6 with the floor against
+# 8.5729e6 without (3640 against 7174 evaluations, 363 against 369 s), the latter reached
+# after 107 s of level 6's alternations instead of 312.  Five KiTS19 left kidneys at the
+# same levels: 734.4 s against 736.9 s to the cap, energy 9.0014e6 against 9.0695e6 (reached
+# after 301 s of level 6 instead of 628), the same Dice.  Three cylinders converge as before
+# (the floor is never reached there).  With the tangent model the floor slowed the descent
+# (apple-1,2 in 2D: levels 6-8 to the cap instead of converged).
+DEFAULT_DET_FLOOR = 0.75
+
 
 @dataclass
 class Parameters:
@@ -164,6 +178,7 @@ class Parameters:
     composition: str = _D["composition"]
     h0_scale: float = _D["h0_scale"]
     h0_renew: int = _D["h0_renew"]
+    det_floor: float = _D["det_floor"]
     checkpoint_every: int = _D["checkpoint_every"]
     gtol: float = _D["gtol"]
     ftol: float = _D["ftol"]
@@ -218,6 +233,16 @@ class Parameters:
         if self.h0_renew:
             return self.h0_renew
         return 4 if dim == 2 else 20
+
+    def det_floor_for(self, h0: str) -> float:
+        """The det floor of the descents, with -1 resolved for the initial Hessian ``h0``:
+        0.75 for the models at the identity (elastic, anisotropic), which do not see the
+        volume term's barrier and overshoot towards det = 0 where a shape is compressed;
+        none for the tangent model, which has the barrier's curvature, and for the metric
+        (the paper's scheme).  Measured in ``DEFAULT_DET_FLOOR``'s comment."""
+        if self.det_floor >= 0:
+            return self.det_floor
+        return DEFAULT_DET_FLOOR if h0 in ("elastic", "anisotropic") else 0.0
 
     def weights_for(self, n: int) -> list[float]:
         """Per-shape weights lambda_i, normalised to sum 1 (default 1/n)."""
@@ -293,6 +318,12 @@ class Parameters:
         if self.h0 == "tangent" and self.descent == "reduced":
             raise UserError("-h0 tangent is renewed between the alternations of -descent lmvm "
                             "or sd; -descent reduced takes elastic, anisotropic or metric")
+        if not (self.det_floor == -1 or 0 <= self.det_floor < 1):
+            raise UserError(f"-det_floor {self.det_floor:g}: expected a fraction in [0, 1) "
+                            "(or -1: the default of -h0)")
+        if self.det_floor > 0 and self.descent == "reduced":
+            raise UserError("-det_floor applies to the descents of each shape (-descent lmvm "
+                            "or sd), not to -descent reduced")
         if self.h0_renew < 0:
             raise UserError(f"-h0_renew {self.h0_renew}: must be at least 1 (or 0: the "
                             "default of the dimension)")

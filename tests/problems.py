@@ -24,6 +24,21 @@ def small_problem(dim: int = 2, level: int = 4, specs=None, **overrides):
     return LevelProblem(lev, params, v, chi), lev, params
 
 
+def identity_start(problem, lev, params):
+    """The identity (zero displacements) and V optimal for the undeformed shapes, where a
+    shape is not at its optimum; returns (displacements, V, the v-step's solver)."""
+    from petscavg.solvers.phasefield import PhaseFieldSolver
+
+    us = [lev.dav.createGlobalVec() for _ in range(problem.n_shapes)]
+    for u in us:
+        u.set(0.0)
+    V = lev.da.createGlobalVec()
+    V.set(1.0)
+    vsolver = PhaseFieldSolver(problem, params.average_boundary)
+    vsolver.solve(us, V)
+    return us, V, vsolver
+
+
 def smooth_displacement(lev, amplitude: float, seed: int = 0) -> PETSc.Vec:
     """A smooth displacement field (a few sines), the same on any number of ranks."""
     rng = np.random.default_rng(seed)

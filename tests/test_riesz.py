@@ -12,13 +12,12 @@ import numpy as np
 import pytest
 from petsc4py import PETSc
 
-from problems import small_problem
+from problems import identity_start, small_problem
 
 from petscavg import compat
 from petscavg.grid.level import create_hierarchy
 from petscavg.solvers.deformation import DeformationSolver
 from petscavg.solvers.defaults import solver_defaults
-from petscavg.solvers.phasefield import PhaseFieldSolver
 from petscavg.solvers.riesz import DAMPING, RieszMap, RieszPC
 
 SIGMA = 0.05  # the default -sigma
@@ -266,14 +265,7 @@ def test_lmvm_without_the_diagonal_scaling_takes_the_same_steps(dim):
     asked for (an option the LMVM matrix read)."""
     problem, lev, params = small_problem(dim, 4)
     riesz = RieszMap(lev, params.sigma)
-    # the optimal V of the undeformed shapes: shape 0 is not at its optimum there
-    zeros = [lev.dav.createGlobalVec() for _ in range(2)]
-    for z in zeros:
-        z.set(0.0)
-    V = lev.da.createGlobalVec()
-    V.set(1.0)
-    vsolver = PhaseFieldSolver(problem, params.average_boundary)
-    vsolver.solve(zeros, V)
+    zeros, V, vsolver = identity_start(problem, lev, params)
     opts = PETSc.Options()
     name = "phi_tao_lmvm_mat_lmvm_scale_type"
     results = []

@@ -110,6 +110,8 @@ class LevelProblem:
         self._memo: list = [None] * self.n_shapes  # [u, V, terms, gradient or None]
         # per shape, the owned cells where its last folding evaluation folded
         self._folded = [np.zeros(0, dtype=np.int64) for _ in range(self.n_shapes)]
+        # per shape, a det floor above the barrier while a descent runs (0: none)
+        self.det_floor = [0.0] * self.n_shapes
         self.evaluations = 0  # of one shape's energy (computed, not remembered)
         # L[V] = V^T (eps K + M / (4 eps)) V - (2 V - 1)^T M 1 / (4 eps): the length's
         # matrix and M 1 are all it needs (no mass or stiffness matrix of its own)
@@ -279,7 +281,11 @@ class LevelProblem:
         energy where the descent ended and for the gradient where the next one starts, at
         the same (u, V), and gets the same numbers without recomputing them."""
         memo = self._memo[i]
-        if (memo is not None and (grad is None or memo[3] is not None)
+        barrier = self._barrier(i)
+        # a remembered evaluation holds under another floor where its answer cannot change
+        same_answer = memo is not None and (memo[4] == barrier or (
+            memo[2].elastic < np.inf and memo[2].min_det > max(barrier, memo[4])))
+        if (same_answer and (grad is None or memo[3] is not None)
                 and memo[0].equal(u) and memo[1].equal(V)):
             if grad is not None:
                 memo[3].copy(grad)
@@ -287,10 +293,11 @@ class LevelProblem:
         terms = self._shape_energy(i, u, V, grad)
         self.evaluations += 1
         if memo is None:
-            memo = self._memo[i] = [u.duplicate(), V.duplicate(), None, None]
+            memo = self._memo[i] = [u.duplicate(), V.duplicate(), None, None, barrier]
         u.copy(memo[0])
         V.copy(memo[1])
         memo[2] = terms
+        memo[4] = barrier
         if grad is not None:
             if memo[3] is None:
                 memo[3] = grad.duplicate()
@@ -306,7 +313,7 @@ class LevelProblem:
         comm = lev.comm.tompi4py()
         ug = lev.ghosted(u, dof=lev.dim)
         want = grad is not None
-        barrier = CORNER_DET_MIN * lev.h
+        barrier = self._barrier(i)
         # Folds first: a corner at det <= barrier is infinite energy whatever the rest, and
         # most trial steps of the line searches fold (a quarter of the evaluations of two
         # kidneys at 33^3, most of those early on a 65^3 level).  A line search backs off
@@ -360,6 +367,10 @@ class LevelProblem:
             lev.dav.localToGlobal(loc, grad, addv=PETSc.InsertMode.ADD_VALUES)
             lev.dav.restoreLocalVec(loc)
         return ShapeEnergy(float(w), float(f) / self.eps, float(mindet))
+
+    def _barrier(self, i: int) -> float:
+        """The det at or below which a corner is a fold for shape i."""
+        return max(CORNER_DET_MIN * self.level.h, self.det_floor[i])
 
     @staticmethod
     def _fold(grad: PETSc.Vec | None, lowest: float) -> ShapeEnergy:

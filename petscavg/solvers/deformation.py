@@ -32,6 +32,15 @@ and inverted by one PCMG V-cycle (``RieszMap``); the tangent one is a coupled do
 
 The stopping test always measures the gradient in the metric R.
 
+``-det_floor theta`` (0.75 with the elastic and anisotropic models, which are blind to the
+volume term's barrier): during a descent of shape i, a trial whose smallest corner det falls
+below theta times the smallest det at the descent's start is rejected like a fold, at the
+cost of the corner pass.  Without it the quasi-Newton step of such a model goes far past
+det = 0 where a shape is compressed (on a KiTS19 kidney at det 0.018 on 65^3: unit step
+folds, a tenth of it gives 93 % of the linear decrease), and the line search halves its
+way back through trials of finite but higher energy, each a full evaluation.  The floor
+only cuts steps: a stationary point with det > 0 is one with the floor or without it.
+
 det D Phi <= 0 is infinite energy: the Armijo line search (default ``-phi_tao_ls_type armijo``)
 backs off from it and never accepts a fold.  Each shape keeps a step scale tau_i, the paper's
 step size: the objective is tau_i E_i, so TAO's unit first step is tau_i R^-1 dE; tau_i is
@@ -163,7 +172,8 @@ class DeformationSolver:
     prefix = "phi_"
 
     def __init__(self, problem: LevelProblem, riesz: RieszMap, steps: int, method: str,
-                 h0: str = "metric", h0_scale: float = 1.0, renew: int = 4):
+                 h0: str = "metric", h0_scale: float = 1.0, renew: int = 4,
+                 det_floor: float = 0.0):
         self.problem = problem
         self.riesz = riesz
         lev = problem.level
@@ -175,6 +185,7 @@ class DeformationSolver:
         self.evaluations = 0
         self.method = method
         self.steps = steps
+        self.det_floor = det_floor
         self.first_value: float | None = None  # shape energy where the last descent started
         self._x = lev.dav.createGlobalVec()
         # keep each shape's quasi-Newton history across alternations (measured: the same
@@ -281,6 +292,15 @@ class DeformationSolver:
             self._stale[i] = False
         if not math.isfinite(self.tau[i]):
             self.tau[i] = self._initial_tau(i, u, V)
+        if self.det_floor > 0:  # a fraction of the smallest det where the descent starts
+            start = self.problem.shape_energy(i, u, V, grad=self.gradient)
+            self.problem.det_floor[i] = self.det_floor * start.min_det
+        try:
+            return self._descend(i, u, V)
+        finally:
+            self.problem.det_floor[i] = 0.0
+
+    def _descend(self, i: int, u: PETSc.Vec, V: PETSc.Vec) -> DescentReport:
         if self.method == "sd":
             return self._steepest_descent(i, u)
         before = self.evaluations

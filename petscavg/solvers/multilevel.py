@@ -273,9 +273,10 @@ class Averager:
                 vsolver.destroy()
                 problem.destroy()
             return V, us, inputs, masks, summary
-        descent = DeformationSolver(problem, riesz, prm.descent_steps, prm.descent,
-                                    prm.h0_for(level.dim), prm.h0_scale,
-                                    prm.h0_renew_for(level.dim))
+        h0 = prm.h0_for(level.dim)
+        descent = DeformationSolver(problem, riesz, prm.descent_steps, prm.descent, h0,
+                                    prm.h0_scale, prm.h0_renew_for(level.dim),
+                                    prm.det_floor_for(h0))
         joint = None
         if prm.joint:
             joint = JointSegmentation(problem, self.shapes, inputs, masks, prm, eps)
