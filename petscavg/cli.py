@@ -217,9 +217,9 @@ def solver_option_names(comm) -> list[str]:
 def check_options(comm) -> list[str]:
     """UserError naming the options of the database that the program does not know (with
     the nearest valid names); returns the solver options that could be neither confirmed nor
-    refused (:func:`petscavg.options.check_option_names`).  Collective."""
-    from .options import (SOLVER_PREFIXES, check_option_names, option_kinds,
-                          unknown_options_message)
+    refused (:func:`petscavg.optionnames.check_option_names`).  Collective."""
+    from .optionnames import SOLVER_PREFIXES, check_option_names, unknown_options_message
+    from .options import option_kinds
 
     names = list(PETSc.Options().getAll())
     errors, _ = check_option_names(names)

@@ -319,7 +319,7 @@ def test_the_table_is_read_before_petsc_starts():
 
 
 def test_option_names_checked():
-    from petscavg.options import check_option_names
+    from petscavg.optionnames import check_option_names
 
     known = ["level", "outdir", "overwrite", "quiet", "memory_check", "log_view",
              "malloc_debug", "options_file", "options_left", "viewer_binary_skip_info"]

@@ -31,7 +31,8 @@ PACKAGE = "petscavg"
 
 BASE_MODULES = {f"{PACKAGE}.{name}" for name in ("errors", "compat", "logs", "profiling",
                                                   "weights")}
-TOP_MODULES = {f"{PACKAGE}.{name}" for name in ("cli", "options", "__main__")} | {PACKAGE}
+TOP_MODULES = {f"{PACKAGE}.{name}" for name in ("cli", "options", "optionnames",
+                                                 "__main__")} | {PACKAGE}
 SUBPACKAGE_RANK = {"kernels": 0, "grid": 1, "inputs": 1, "model": 2, "output": 3,
                    "solvers": 4, "post": 4}
 NO_OPTIONS = ("kernels", "grid", "model", "inputs")
