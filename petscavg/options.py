@@ -137,8 +137,10 @@ _D = {name: default for name, _, default, _ in OPTIONS}
 # after 107 s of level 6's alternations instead of 312.  Five KiTS19 left kidneys at the
 # same levels: 734.4 s against 736.9 s to the cap, energy 9.0014e6 against 9.0695e6 (reached
 # after 301 s of level 6 instead of 628), the same Dice.  Three cylinders converge as before
-# (the floor is never reached there).  With the tangent model the floor slowed the descent
-# (apple-1,2 in 2D: levels 6-8 to the cap instead of converged).
+# (the floor is never reached there).  With the tangent model the levels took longer to
+# pass the stopping test (apple-1,2 in 2D: levels 6-8 at the cap, 82 s, instead of
+# converged in 43 s, to an energy lower by 1e-4; two kidneys at 33^3: 101 alternations
+# against 82).
 DEFAULT_DET_FLOOR = 0.75
 
 
