@@ -69,7 +69,8 @@ OPTIONS = [
      "renewed after each checkpoint); 0: 4 in 2D, 20 in 3D"),
     ("det_floor", float, -1.0, "a trial step of a shape's descent whose smallest det D Phi "
      "falls below this fraction of the smallest det where the descent started is rejected "
-     "like a fold (0: none; -1: 0.75 with -h0 elastic and anisotropic, none otherwise)"),
+     "like a fold (0: none; -1: 0.75 with -h0 elastic and anisotropic, and with tangent in "
+     "3D; none otherwise)"),
     ("stop", str, "gradient", "stopping test of a level: gradient (-gtol and -ftol) or change "
      "(the paper's: the change of (V, Phi_i) below -threshold twice)"),
     ("gtol", float, 1e-2, "converged when sqrt(g^T R^-1 g) of dE/du at the optimal V has fallen "
@@ -137,10 +138,12 @@ _D = {name: default for name, _, default, _ in OPTIONS}
 # after 107 s of level 6's alternations instead of 312.  Five KiTS19 left kidneys at the
 # same levels: 734.4 s against 736.9 s to the cap, energy 9.0014e6 against 9.0695e6 (reached
 # after 301 s of level 6 instead of 628), the same Dice.  Three cylinders converge as before
-# (the floor is never reached there).  With the tangent model the levels took longer to
-# pass the stopping test (apple-1,2 in 2D: levels 6-8 at the cap, 82 s, instead of
-# converged in 43 s, to an energy lower by 1e-4; two kidneys at 33^3: 101 alternations
-# against 82).
+# (the floor is never reached there).  The tangent model in 3D, the two kidneys at the
+# same levels: 526.3 s against 599.5 s, level 5 converged in 100 alternations against 142,
+# level 6's energy at the cap 8.4414e6 against 8.4815e6 (reached after 215 s of level 6
+# instead of 522); on 33^3 alone (-level 5) 101 alternations against 82, to an energy lower
+# by 6e-5.  In 2D its levels took longer to pass the stopping test (apple-1,2: levels 6-8
+# at the cap, 82 s, instead of converged in 43 s, to an energy lower by 1e-4): none there.
 DEFAULT_DET_FLOOR = 0.75
 
 
@@ -234,15 +237,18 @@ class Parameters:
             return self.h0_renew
         return 4 if dim == 2 else 20
 
-    def det_floor_for(self, h0: str) -> float:
-        """The det floor of the descents, with -1 resolved for the initial Hessian ``h0``:
-        0.75 for the models at the identity (elastic, anisotropic), which do not see the
-        volume term's barrier and overshoot towards det = 0 where a shape is compressed;
-        none for the tangent model, which has the barrier's curvature, and for the metric
-        (the paper's scheme).  Measured in ``DEFAULT_DET_FLOOR``'s comment."""
+    def det_floor_for(self, h0: str, dim: int) -> float:
+        """The det floor of the descents, with -1 resolved for the initial Hessian ``h0`` in
+        dimension ``dim``: 0.75 for the models at the identity (elastic, anisotropic), which
+        do not see the volume term's barrier and overshoot towards det = 0 where a shape is
+        compressed, and for the tangent model in 3D (renewed only every 20 alternations
+        there); none for the tangent model in 2D and for the metric (the paper's scheme).
+        Measured in ``DEFAULT_DET_FLOOR``'s comment."""
         if self.det_floor >= 0:
             return self.det_floor
-        return DEFAULT_DET_FLOOR if h0 in ("elastic", "anisotropic") else 0.0
+        if h0 in ("elastic", "anisotropic") or (h0 == "tangent" and dim == 3):
+            return DEFAULT_DET_FLOOR
+        return 0.0
 
     def weights_for(self, n: int) -> list[float]:
         """Per-shape weights lambda_i, normalised to sum 1 (default 1/n)."""

@@ -86,15 +86,18 @@ def test_descent_keeps_the_floor_and_still_descends():
 
 
 def test_default_floor_follows_the_initial_hessian():
-    """-1 (the default): the floor for the models at the identity, none for the tangent
-    model and the metric; a value given is used with any model."""
+    """-1 (the default): the floor for the models at the identity and for the tangent model
+    in 3D, none for the tangent model in 2D and for the metric; a value given is used with
+    any model."""
     params = Parameters()
-    assert params.det_floor_for("elastic") == DEFAULT_DET_FLOOR
-    assert params.det_floor_for("anisotropic") == DEFAULT_DET_FLOOR
-    assert params.det_floor_for("tangent") == 0.0
-    assert params.det_floor_for("metric") == 0.0
-    assert Parameters(det_floor=0.5).det_floor_for("tangent") == 0.5
-    assert Parameters(det_floor=0.0).det_floor_for("elastic") == 0.0
+    for dim in (2, 3):
+        assert params.det_floor_for("elastic", dim) == DEFAULT_DET_FLOOR
+        assert params.det_floor_for("anisotropic", dim) == DEFAULT_DET_FLOOR
+        assert params.det_floor_for("metric", dim) == 0.0
+    assert params.det_floor_for("tangent", 2) == 0.0
+    assert params.det_floor_for("tangent", 3) == DEFAULT_DET_FLOOR
+    assert Parameters(det_floor=0.5).det_floor_for("tangent", 2) == 0.5
+    assert Parameters(det_floor=0.0).det_floor_for("elastic", 3) == 0.0
 
 
 @pytest.mark.parametrize("args, text", [

@@ -33,7 +33,8 @@ and inverted by one PCMG V-cycle (``RieszMap``); the tangent one is a coupled do
 The stopping test always measures the gradient in the metric R.
 
 ``-det_floor theta`` (0.75 with the elastic and anisotropic models, which are blind to the
-volume term's barrier): during a descent of shape i, a trial whose smallest corner det falls
+volume term's barrier, and with the tangent model in 3D, renewed only every 20 alternations
+there): during a descent of shape i, a trial whose smallest corner det falls
 below theta times the smallest det at the descent's start is rejected like a fold, at the
 cost of the corner pass.  Without it the quasi-Newton step of such a model goes far past
 det = 0 where a shape is compressed (on a KiTS19 kidney at det 0.018 on 65^3: unit step
