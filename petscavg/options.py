@@ -131,7 +131,7 @@ OPTIONS = [
 
 _D = {name: default for name, _, default, _ in OPTIONS}
 
-# -det_floor's default with the models at the identity (Parameters.det_floor_for).  Two
+# -det_floor's default where it applies (Parameters.det_floor_for).  Two
 # KiTS19 kidneys, default levels 5 and 6, -h0 elastic, 2 ranks, one run after the other: to
 # the 200-alternation cap on level 6 either way, energy 8.5233e6 with the floor against
 # 8.5729e6 without (3640 against 7174 evaluations, 363 against 369 s), the latter reached
@@ -241,9 +241,9 @@ class Parameters:
         """The det floor of the descents, with -1 resolved for the initial Hessian ``h0`` in
         dimension ``dim``: 0.75 for the models at the identity (elastic, anisotropic), which
         do not see the volume term's barrier and overshoot towards det = 0 where a shape is
-        compressed, and for the tangent model in 3D (renewed only every 20 alternations
-        there); none for the tangent model in 2D and for the metric (the paper's scheme).
-        Measured in ``DEFAULT_DET_FLOOR``'s comment."""
+        compressed, and for the tangent model in 3D, where it was faster too; none for the
+        tangent model in 2D and for the metric (the paper's scheme).  Measured in
+        ``DEFAULT_DET_FLOOR``'s comment."""
         if self.det_floor >= 0:
             return self.det_floor
         if h0 in ("elastic", "anisotropic") or (h0 == "tangent" and dim == 3):

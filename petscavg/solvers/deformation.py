@@ -33,10 +33,10 @@ and inverted by one PCMG V-cycle (``RieszMap``); the tangent one is a coupled do
 The stopping test always measures the gradient in the metric R.
 
 ``-det_floor theta`` (0.75 with the elastic and anisotropic models, which are blind to the
-volume term's barrier, and with the tangent model in 3D, renewed only every 20 alternations
-there): during a descent of shape i, a trial whose smallest corner det falls
-below theta times the smallest det at the descent's start is rejected like a fold, at the
-cost of the corner pass.  Without it the quasi-Newton step of such a model goes far past
+volume term's barrier, and with the tangent model in 3D, where it was measured faster
+too): during a descent of shape i, a trial whose smallest corner det falls below theta
+times the smallest det at the descent's start is rejected like a fold, at the cost of the
+corner pass.  Without it the quasi-Newton step of such a model goes far past
 det = 0 where a shape is compressed (on a KiTS19 kidney at det 0.018 on 65^3: unit step
 folds, a tenth of it gives 93 % of the linear decrease), and the line search halves its
 way back through trials of finite but higher energy, each a full evaluation.  The floor
