@@ -64,6 +64,26 @@ def smooth_scalar(lev, seed: int = 1) -> PETSc.Vec:
     return v
 
 
+def galerkin_chain(pc: PETSc.PC, fine: PETSc.Mat) -> PETSc.Mat:
+    """P^T A P down PCMG's own interpolations, to the coarsest level (a new matrix)."""
+    A = fine
+    for k in range(pc.getMGLevels() - 1, 0, -1):
+        coarse = A.ptap(pc.getMGInterpolation(k))
+        if A is not fine:
+            A.destroy()
+        A = coarse
+    return A
+
+
+def relative_difference(A: PETSc.Mat, B: PETSc.Mat) -> float:
+    """||A - B||_F / ||B||_F."""
+    diff = A.copy()
+    diff.axpy(-1.0, B)
+    error = diff.norm(PETSc.NormType.FROBENIUS)
+    diff.destroy()
+    return error / B.norm(PETSc.NormType.FROBENIUS)
+
+
 def run_cli(args, ranks: int = 1, timeout: float = 600, cwd=None, module: str = "petscavg"):
     """Run ``python -m petscavg`` (or another module) as a user does (under mpirun for
     ranks > 1)."""

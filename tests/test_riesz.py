@@ -8,17 +8,20 @@ PCPYTHON.  Right-hand sides are functions of the node coordinates, so every test
 
 from __future__ import annotations
 
+import ctypes
+
 import numpy as np
 import pytest
+from mpi4py import MPI
 from petsc4py import PETSc
 
-from problems import identity_start, small_problem
+from problems import galerkin_chain, identity_start, relative_difference, small_problem
 
 from petscavg import compat
 from petscavg.grid.level import create_hierarchy
 from petscavg.solvers.deformation import DeformationSolver
 from petscavg.solvers.defaults import solver_defaults
-from petscavg.solvers.riesz import DAMPING, RieszMap, RieszPC
+from petscavg.solvers.riesz import DAMPING, RieszMap, RieszPC, _vcycle
 
 SIGMA = 0.05  # the default -sigma
 
@@ -102,18 +105,6 @@ def test_the_default_is_one_v_cycle_that_reduces_the_residual():
     lev.destroy()
 
 
-def _galerkin_chain(pc: PETSc.PC, fine: PETSc.Mat) -> PETSc.Mat:
-    """P^T A P down PCMG's own interpolations, to the coarsest level."""
-    A = fine
-    for k in range(pc.getMGLevels() - 1, 0, -1):
-        P = pc.getMGInterpolation(k)
-        coarse = A.ptap(P)
-        if A is not fine:
-            A.destroy()
-        A = coarse
-    return A
-
-
 @pytest.mark.mpi
 @pytest.mark.parametrize("dim, level, coarsest", [(2, 5, 2), (2, 6, 3), (3, 4, 2)])
 def test_multigrid_levels_and_galerkin_coarse_operator(dim, level, coarsest):
@@ -131,19 +122,60 @@ def test_multigrid_levels_and_galerkin_coarse_operator(dim, level, coarsest):
     coarse_op, _ = pc.getMGCoarseSolve().getOperators()
     nodes = (2**coarsest + 1) ** dim
     assert coarse_op.getSize() == (nodes, nodes)
-    reference = _galerkin_chain(pc, riesz.scalar)
-    diff = coarse_op.copy()
-    diff.axpy(-1.0, reference)
-    error = diff.norm(PETSc.NormType.FROBENIUS)
-    size = reference.norm(PETSc.NormType.FROBENIUS)
-    assert error <= 1e-12 * size, (error, size)
+    reference = galerkin_chain(pc, riesz.scalar)
+    assert relative_difference(coarse_op, reference) <= 1e-12
     for k in range(1, pc.getMGLevels()):
         smoother = pc.getMGSmoother(k)
         assert smoother.getType() == "richardson"
         assert smoother.getPC().getType() == "jacobi"
-    for obj in (diff, reference, riesz):
+    for obj in (reference, riesz):
         obj.destroy()
     lev.destroy()
+
+
+def _heap_in_use() -> int:
+    """Bytes of the C heap in use (glibc's mallinfo2: PETSc's objects are there)."""
+    class Info(ctypes.Structure):
+        _fields_ = [(name, ctypes.c_size_t) for name in (
+            "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks",
+            "uordblks", "fordblks", "keepcost")]
+    libc = ctypes.CDLL("libc.so.6")
+    if not hasattr(libc, "mallinfo2"):
+        pytest.skip("no glibc mallinfo2 here")
+    libc.mallinfo2.restype = Info
+    info = libc.mallinfo2()
+    return info.uordblks + info.hblkhd
+
+
+@pytest.mark.mpi
+def test_v_cycle_keeps_no_intermediate_data_of_its_galerkin_products():
+    """A 3D V-cycle holds about 85 bytes per owned node besides its operator (the Galerkin
+    operators, work vectors).  PCMG's own Galerkin option (-riesz_pc_mg_galerkin both) also
+    keeps the intermediate data of PETSc's parallel triple products on them: measured 480
+    bytes per node on 2 ranks, 80 on 1 (where the test sees no difference)."""
+    lev = create_hierarchy(PETSc.COMM_WORLD, 3, 5, 5)[0]
+    lev.interpolations(lev.level - 1)  # shared by the V-cycles of the level: built first
+    A = lev.weighted_operator(1.0, 0.5 * SIGMA**2)
+    owned = A.getLocalSize()[0]
+    held = {}
+    opts = PETSc.Options()
+    for name, galerkin in (("ours", None), ("PCMG's", "both")):
+        if galerkin is not None:
+            opts["riesz_pc_mg_galerkin"] = galerkin
+        before = _heap_in_use()
+        try:
+            ksp = _vcycle("riesz_", A, lev, lev.level - 1)
+        finally:
+            if galerkin is not None:
+                opts.delValue("riesz_pc_mg_galerkin")
+        held[name] = PETSc.COMM_WORLD.tompi4py().allreduce(
+            (_heap_in_use() - before) / owned, op=MPI.MAX)
+        ksp.destroy()
+    A.destroy()
+    lev.destroy()
+    assert held["ours"] < 150, held
+    if PETSc.COMM_WORLD.getSize() > 1:
+        assert held["PCMG's"] > 300, held  # the test sees what it guards against
 
 
 def _dm_vcycle(operator: PETSc.Mat, dm: PETSc.DM, levels: int) -> PETSc.KSP:

@@ -17,7 +17,7 @@ from petscavg.kernels.quadrature import corners
 from petscavg.kernels.tangent import coupled_stencil
 
 from conftest import REPO, SHARED_DATA
-from problems import run_cli
+from problems import galerkin_chain, relative_difference, run_cli
 
 R = S = 2.0
 
@@ -328,3 +328,38 @@ def test_tangent_v_cycle_contracts_where_one_rank_one_term_dominates_cells(d):
     # V-cycle reduces slowly (measured 1 + 2e-5 in 2D, from roundoff with entries 1e8 apart)
     assert rho["safe"] <= 1.0 + 1e-3, rho
     assert rho["metric's"] > 2.0, rho  # the test sees the failure it guards against
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("d", [2, 3])
+def test_update_renews_every_level_of_the_v_cycle(d):
+    """After each update, every coarse level of the model's V-cycle is P^T A P of the new
+    matrix, and the V-cycle gives the same numbers bit for bit as one set up afresh on it
+    (so no level keeps an old operator, residual matrix or smoother: a stale inverse block
+    diagonal made such a V-cycle diverge)."""
+    from petscavg.solvers.riesz import SAFE_DAMPING, TangentModel, _vcycle
+
+    lev = create_hierarchy(PETSc.COMM_WORLD, d, 2, 4 if d == 3 else 5)[-1]
+    model = TangentModel(lev, 0.05, 1.0)
+    pc = model.ksp.getPC()
+    x = lev.dav.createGlobalVec()
+    x.setArray(np.cos(np.arange(x.getLocalSize()) + x.getOwnershipRange()[0]))
+    ours, fresh = x.duplicate(), x.duplicate()
+    previous = galerkin_chain(pc, model.matrix)
+    for seed in (0, 1):
+        model.update(iter(_dominated_cells_stencil(lev, seed=seed)))
+        chain = galerkin_chain(pc, model.matrix)
+        coarse, _ = pc.getMGCoarseSolve().getOperators()
+        assert relative_difference(previous, chain) > 1e-2  # the update changed the levels
+        assert relative_difference(coarse, chain) <= 1e-12
+        model.apply(x, ours)
+        reference = _vcycle("riesz_", model.matrix, lev, pc.getMGLevels(), dof=d,
+                            smoother="pbjacobi", damping=SAFE_DAMPING)
+        reference.solve(x, fresh)
+        assert np.array_equal(ours.getArray(), fresh.getArray())
+        for obj in (previous, reference):
+            obj.destroy()
+        previous = chain
+    for obj in (previous, x, ours, fresh, model):
+        obj.destroy()
+    lev.destroy()

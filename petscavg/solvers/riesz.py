@@ -4,7 +4,8 @@ The metric (Psi1, Psi2)_sigma = (Psi1, Psi2)_L2 + sigma^2/2 (D Psi1, D Psi2)_L2 
 R = M + sigma^2/2 K on each displacement component.  The Riesz map turns the derivative (a dual
 vector) into the gradient (a displacement): solve R g = dE.  KSP prefix ``riesz_``; by default a
 single multigrid V-cycle (the paper: enough) with PCMG and Galerkin coarse operators on the
-level's DMDA hierarchy (its interpolations, shared by every V-cycle on the level).
+level's DMDA hierarchy (its interpolations, shared by every V-cycle on the level; the
+coarse operators computed here, :func:`galerkin_levels`).
 """
 
 from __future__ import annotations
@@ -90,8 +91,9 @@ def _vcycle(prefix: str, operator: PETSc.Mat, level: Level, levels: int, dof: in
     """One multigrid V-cycle for ``operator`` (on dof-``dof`` fields of ``level``) with the
     level's shared interpolations (:meth:`Level.interpolations`).  Collective.
 
-    Galerkin coarse operators have no petsc4py setter, and the smoothers of the levels exist
-    only once PCMG is set up: defaults as options.  Smoothers that do not depend on the
+    The coarse operators are Galerkin's, P^T A P level by level (:func:`galerkin_levels`).
+    The smoothers of the levels exist only once PCMG is set up: their defaults are given as
+    options.  Smoothers that do not depend on the
     partition (parallel SOR is block-local, and Chebyshev estimates eigenvalues from a random
     right-hand side), so that the descent directions are the same on any number of ranks:
     damped (point-block) Jacobi.  Its damping keeps the smoother contracting where the
@@ -108,16 +110,41 @@ def _vcycle(prefix: str, operator: PETSc.Mat, level: Level, levels: int, dof: in
     pc = ksp.getPC()
     pc.setType("mg")
     pc.setMGLevels(max(1, levels))
-    with solver_defaults(prefix, {"pc_mg_galerkin": "both",
-                                  "mg_levels_ksp_type": "richardson",
+    with solver_defaults(prefix, {"mg_levels_ksp_type": "richardson",
                                   "mg_levels_ksp_richardson_scale": damping[level.dim],
                                   "mg_levels_pc_type": smoother}):
         ksp.setFromOptions()
         # after the options: -<prefix>pc_mg_levels may have changed the number of levels
         for k, interpolation in enumerate(level.interpolations(pc.getMGLevels(), dof)):
             pc.setMGInterpolation(k + 1, interpolation)
+        galerkin_levels(pc, operator)
         set_up(ksp, prefix)
     return ksp
+
+
+def galerkin_levels(pc: PETSc.PC, operator: PETSc.Mat, update: bool = False) -> None:
+    """Give PCMG's coarser levels the Galerkin operators P^T A P of ``operator``, from the
+    finest level down (``update``: the new values into the levels' matrices, which PCMG's
+    residuals keep from its first set-up).  Collective.
+
+    PCMG's own Galerkin option (``-pc_mg_galerkin``) keeps, on each coarse operator, the
+    intermediate data of PETSc's parallel triple product for a later numeric-only update
+    (measured on 2 ranks at 65^3: about 480 bytes per fine node and V-cycle, against 80
+    on 1 rank).  Here each product is copied (the values only) and freed.  The copies are
+    the same numbers bit for bit."""
+    fine = operator
+    for k in range(pc.getMGLevels() - 1, 0, -1):
+        product = fine.ptap(pc.getMGInterpolation(k))
+        smoother = pc.getMGSmoother(k - 1)
+        if update:  # PCMG's residuals keep the matrices of the first set-up: the same ones
+            coarse, _ = smoother.getOperators()
+            product.copy(coarse, PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+            coarse.assemble()  # else the matrix keeps its cached (inverse) block diagonal
+        else:
+            coarse = product.copy()
+        smoother.setOperators(coarse)  # the smoother's PC is set up again on the next solve
+        product.destroy()
+        fine = coarse
 
 
 class CoupledModel:
@@ -193,6 +220,7 @@ class TangentModel(CoupledModel):
             self.level.add_coupled_stencil(self.matrix, lo, shape, stencil)
         self.matrix.assemble()
         self.ksp.setOperators(self.matrix)
+        galerkin_levels(self.ksp.getPC(), self.matrix, update=True)
 
 
 class _ComponentwiseOperator:
