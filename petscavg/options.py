@@ -219,7 +219,7 @@ class Parameters:
 
     def h0_for(self, dim: int) -> str:
         """The initial Hessian -h0 names, with auto resolved: tangent in 2D; elastic in 3D
-        (where the tangent model's matrix costs 6.3 kB per node and shape) and with
+        (where the tangent model's matrix costs 5.7 kB per node and shape) and with
         -descent reduced."""
         if self.h0 != "auto":
             return self.h0

@@ -523,22 +523,24 @@ def test_a_failed_runs_log_does_not_block_the_next(tmp_path):
 
 def test_memory_estimate_reproduces_the_calibration():
     """Measured peak RSS (MB, largest rank) of the calibration runs; the estimate lies above
-    each, by less than a quarter (the 4 ranks' point: by less than 40 %)."""
+    each, by less than a quarter."""
     from petscavg.inputs.memory import estimate_mb
 
     # (dim, level, ranks, shapes): MB; 3D: KiTS19 kidneys (petscavg/inputs/memory.py)
     measured = {(2, 7, 1, 2): 296, (2, 8, 1, 2): 482, (2, 8, 2, 2): 396, (2, 9, 1, 2): 1193,
                 (2, 7, 1, 4): 333,
-                (3, 6, 1, 1): 1012, (3, 6, 1, 3): 1552, (3, 6, 1, 5): 2090,
-                (3, 6, 2, 3): 1166, (3, 6, 2, 5): 1560, (3, 5, 1, 5): 501,
-                (3, 7, 2, 5): 10346}
+                (3, 6, 1, 1): 1012, (3, 6, 1, 3): 1549, (3, 6, 1, 5): 2088,
+                (3, 6, 2, 1): 668, (3, 6, 2, 3): 952, (3, 6, 2, 5): 1239, (3, 6, 4, 3): 629,
+                (3, 5, 1, 5): 499, (3, 7, 2, 5): 7864}
     for (dim, level, ranks, shapes), mb in measured.items():
         estimate = estimate_mb(level, dim, shapes, ranks)
         assert mb <= estimate <= 1.25 * mb, (dim, level, ranks, shapes, estimate, mb)
-    assert 744 <= estimate_mb(6, 3, 3, 4) <= 1.4 * 744
-    # three generated cylinders: 1546 MB at 65^3 on 1 rank, 7318 at 129^3 on 2
+    # three generated cylinders: 1546 MB at 65^3 on 1 rank, 5625 at 129^3 on 2
     assert 1546 <= estimate_mb(6, 3, 3, 1) <= 1.25 * 1546
-    assert 7318 <= estimate_mb(7, 3, 3, 2) <= 1.25 * 7318
+    assert 5625 <= estimate_mb(7, 3, 3, 2) <= 1.25 * 5625
+    # the tangent model: two kidneys on 2 ranks, 505 MB at 33^3 and 2301 at 65^3
+    assert 505 <= estimate_mb(5, 3, 2, 2, tangent=True) <= 1.25 * 505
+    assert 2301 <= estimate_mb(6, 3, 2, 2, tangent=True) <= 1.25 * 2301
     assert estimate_mb(8, 2, 4, 1) > estimate_mb(8, 2, 2, 1) > estimate_mb(8, 2, 2, 2)
 
 

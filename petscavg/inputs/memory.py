@@ -9,30 +9,29 @@ ranks: B is what Python, PETSc, MPI, numba and the libraries take before the gri
 a_d + b_d n bytes per node are distributed over the ranks (the vectors and matrices of every
 level, the TAO and multigrid work vectors, the per-shape fields); r_d n bytes per node do not
 shrink with the ranks in the fit (the inputs do: rank 0 reads them and every rank keeps only
-the block of each signed distance its nodes need, so this is what the fit could not tell
-from overheads; on 3 KiTS19 kidneys at 65^3 with 3 alternations on one level the measured
-peak was 1552, 1166/1132 and 744/716/718/701 MiB on 1, 2 and 4 ranks, against estimates of
-1670, 1211 and 982).
+the block of each signed distance its nodes need; each shape's gathered box of V for the
+composition is one candidate for what remains).
 
-The 3D constants were fitted again (least squares, then rounded up) once TAO LMVM kept no
-scaling of its J0 (10 vectors per shape fewer) and the V-cycles of a level shared its
-interpolations: KiTS19 left kidneys (``scripts/bench``'s) with ``-max_it 3`` on one level,
-the peak MiB per rank (largest rank, the run's own ``peak_memory_mb_per_rank``) at 65^3
-with 1, 3 and 5 shapes on 1 rank 1012, 1552, 2090, with 3 and 5 on 2 ranks 1166, 1560,
-at 33^3 with 5 on 1 rank 501, at 129^3 with 5 on 2 ranks 10346.  The fit gave a, b, r =
-1866, 467, 586 (within 2 % of every point); rounded up to 2000, 500, 640 the estimate
-lies 3-10 % above each.  (Before those two changes: a, b, r = 2200, 900, 750, fitted on
-generated cylinders.)  The 2D constants are those of the earlier fit (an estimate above
-what the leaner kernels need).
+The 3D constants were fitted again (least squares, then rounded up) once the V-cycles kept
+no intermediate data of PETSc's parallel triple products (``solvers/riesz.py``,
+``galerkin_levels``): until then about 480 bytes per node and V-cycle on 2 ranks, against
+80 on 1, had looked like a part that does not shrink with the ranks (r was 640).  KiTS19
+left kidneys (``scripts/bench``'s) with ``-max_it 3`` on one level, the peak MiB per rank
+(largest rank, the run's own ``peak_memory_mb_per_rank``): at 65^3 with 1, 3 and 5 shapes
+on 1 rank 1012, 1549, 2088, on 2 ranks 668, 952, 1239, with 3 on 4 ranks (2 cores) 629, at
+33^3 with 5 on 1 rank 499, at 129^3 with 5 on 2 ranks 7864.  The fit gave a, b, r = 1970,
+934, 89 (within 2.2 % of every point); rounded up to 2100, 1000, 100 the estimate lies 2-9
+% above each.  (Before: a, b, r = 2000, 500, 640; before the LMVM and interpolation changes
+of ``solvers/deformation.py`` and ``grid/level.py``: 2200, 900, 750, fitted on generated
+cylinders.)  The 2D constants are those of the earlier fit (an estimate above what the
+leaner kernels need).
 
-The constants were measured (peak RSS, ``/usr/bin/time -v``) on the generated bars and cylinders
-with Debian's PETSc 3.18 and the descent with the elastic initial Hessian (``-h0 elastic``),
-``-max_it 3 -figures 0`` (more alternations do not raise the peak): 2D levels 7, 8 and 9 with 2
-shapes, level 7 with 4 shapes, level 8 on 2 ranks; 3D levels 4, 5 and 6 with 2 shapes, level 5
-with 4 shapes and on 2 ranks.  Measured (MiB): 2D level 7 296, level 8 482 (396 on 2 ranks),
-level 9 1193, level 7 with 4 shapes 333; 3D level 4 269, level 5 475 (388 on 2 ranks),
-level 6 2032, level 5 with 4 shapes 595.  B, a, b and r were fitted to these and rounded up,
-so that the estimate lies 5-20 % above what was measured.  The tangent initial Hessian
+The 2D constants were measured (peak RSS, ``/usr/bin/time -v``) on the generated bars with
+Debian's PETSc 3.18 and ``-h0 elastic``, ``-max_it 3 -figures 0`` (more alternations do not
+raise the peak): levels 7, 8 and 9 with 2 shapes, level 7 with 4 shapes, level 8 on 2 ranks
+(MiB: 296, 482, 1193, 333 and 396 on 2 ranks), and B, a, b and r fitted to these (with the
+3D points of that time) and rounded up, so that the estimate lies 5-20 % above what was
+measured.  The tangent initial Hessian
 (``-h0 tangent``, the 2D default) adds t_d n bytes per node, distributed: its coupled dof-d
 matrix and the metric it starts from, their multigrid levels and the stencil of a renewal,
 per shape (2D: measured 860 MiB against 625 estimated without it for five 257^2 shapes on 2
@@ -59,10 +58,11 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".vtk", ".vtu", ".msh", ".mesh"
 # B (MB)
 BASE_MB = 250.0
 # bytes per node of the finest level: a_d, b_d (distributed), r_d (on every rank), per d
-PER_NODE = {2: (1800.0, 720.0, 650.0), 3: (2000.0, 500.0, 640.0)}
-# t_d: bytes per node and shape of the tangent model (3D: 2 KiTS19 kidneys at 33^3 on 2
-# ranks, 645/607 MiB peak against 429/380 with -h0 elastic: 6.3 kB per node and shape)
-TANGENT_PER_NODE = {2: 1600.0, 3: 6500.0}
+PER_NODE = {2: (1800.0, 720.0, 650.0), 3: (2100.0, 1000.0, 100.0)}
+# t_d: bytes per node and shape of the tangent model (3D: 2 KiTS19 kidneys on 2 ranks,
+# -max_it 3 on one level, peak MiB of the largest rank with -h0 tangent against elastic:
+# 505 against 328 at 33^3, 2301 against 811 at 65^3, i.e. 5.2 and 5.7 kB per node and shape)
+TANGENT_PER_NODE = {2: 1600.0, 3: 6000.0}
 
 
 def nodes(level: int, dim: int) -> int:
