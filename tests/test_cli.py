@@ -48,6 +48,9 @@ def test_partial_names_are_what_the_check_looks_for(tmp_path):
     # a solver option PETSc refuses when it sets the solver up: its message, no traceback
     (["-riesz_mg_levels_ksp_type", "chebyshev", "-riesz_mg_levels_ksp_chebyshev_esteig_noisy",
       "0"], "-riesz_ solver cannot be set up with these options: Chebyshev must use a noisy"),
+    # ... and one whose operator exists only at its first solve (the v-step's)
+    (["-v_pc_type", "lu", "-v_pc_factor_mat_solver_type", "nosuch"],
+     "-v_ solver cannot be set up with these options: Could not locate solver type nosuch"),
 ])
 def test_bad_input_one_line_per_run(tmp_path, ranks, args, message):
     result = run_cli(["-outdir", str(tmp_path / "out"), *args], ranks=ranks, timeout=120)

@@ -19,7 +19,7 @@ from petsc4py import PETSc
 
 from ..model.energy import LevelProblem
 from ..profiling import event
-from .checks import check_ksp
+from .checks import check_ksp, set_up
 
 
 class PhaseFieldSolver:
@@ -55,6 +55,7 @@ class PhaseFieldSolver:
         event("v-solve").begin()
         self.ksp.setOperators(self.A)
         self.ksp.setInitialGuessNonzero(True)
+        set_up(self.ksp, "v_")  # an option its PC cannot take: one line, not a traceback
         self.ksp.solve(self.b, V)
         event("v-solve").end()
         self.iterations = check_ksp(self.ksp, "phase-field system (-v_)")

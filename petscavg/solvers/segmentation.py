@@ -41,7 +41,7 @@ from ..grid.level import Level
 from ..kernels.fem import cell_values, gradient_norm2
 from ..inputs.grey import GreyShape
 from ..profiling import event
-from .checks import check_ksp
+from .checks import check_ksp, set_up
 
 logger = logging.getLogger(__name__)
 
@@ -160,6 +160,7 @@ class Segmentation:
     def _solve(self, mat: PETSc.Mat, rhs: PETSc.Vec, x: PETSc.Vec, what: str) -> int:
         self.ksp.setOperators(mat)
         self.ksp.setInitialGuessNonzero(True)
+        set_up(self.ksp, "seg_")
         event("seg-solve").begin()
         self.ksp.solve(rhs, x)
         event("seg-solve").end()
