@@ -129,6 +129,12 @@ def main(argv: list[str] | None = None) -> int:
     import petsc4py
 
     petsc4py.init(petsc_argv)
+    from petsc4py import PETSc
+
+    if not PETSc.Options().hasName("options_left"):
+        # the run names the options no solver read itself, in one line: PETSc's own list at
+        # exit (printed by default by its debug builds) would repeat it
+        PETSc.Options()["options_left"] = "0"
     from .cli import run
 
     return run(line.files, want_help, problems=line.problems)

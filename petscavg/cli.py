@@ -302,6 +302,8 @@ def prepare_outdir(params, mpi) -> list[str]:
     Collective."""
     from .output import fields as output
 
+    output.check_parallel_hdf5(mpi.size)
+
     outdir = params.outdir
 
     def failure(exc: OSError) -> UserError:

@@ -9,6 +9,16 @@ from petsc4py import PETSc
 
 VERSION = PETSc.Sys.getVersion()
 
+# TAO's converged reasons: PETSc.TAO.Reason in petsc4py 3.18, TAO.ConvergedReason later
+TAO_REASON = getattr(PETSc.TAO, "ConvergedReason", None) or PETSc.TAO.Reason
+
+# What TAO is given as the energy of a fold (infinite in the model): PETSc 3.26's TAO stops
+# with an error on an infinite objective, where 3.18's line searches backed off from it.
+# Armijo's test fails on it as on infinity (and the step is cut by -tao_ls_armijo_beta,
+# which is PETSc's factor for infinity too by default, 0.5); the margin to the largest float
+# keeps differences and small multiples of it finite.
+FOLD_VALUE = 1e300
+
 
 def tao_step_length(tao: PETSc.TAO) -> float:
     """Length of the last accepted line-search step (getSolutionStatus works in 3.18 on)."""

@@ -232,8 +232,9 @@ def test_tangent_model_descends_in_3d_with_a_contracting_smoother(tmp_path):
     """The cylinders at 17^3 with -h0 tangent: every alternation after the first lowers the
     energy with nonzero steps.  With the 2D smoothers' damping 0.6 (27/8 * 0.6 > 2: the
     point-block Jacobi smoother diverges on mass-like modes of the 3D operator) the
-    V-cycle is no longer positive definite, no line search finds a descent, and the level
-    stops as stalled instead of running to -max_it."""
+    V-cycle is no longer positive definite and the line searches find no descent (PETSc
+    3.18's TAO then stalls the level; with 3.26 one alternation's steps are 0 and the later
+    ones shorter)."""
     base = ["-options_file", os.path.join(REPO, "inputs", "cylinders3d.opts"), "-level", "4",
             "-coarse_level", "4", "-h0", "tangent", "-figures", "0"]
     result = run_cli([*base, "-max_it", "12", "-outdir", str(tmp_path / "a")], timeout=300)
@@ -244,8 +245,8 @@ def test_tangent_model_descends_in_3d_with_a_contracting_smoother(tmp_path):
     assert all(min(h["steps"]) > 0 for h in history[1:])
     result = run_cli([*base, "-max_it", "12", "-riesz_mg_levels_ksp_richardson_scale", "0.6",
                       "-outdir", str(tmp_path / "b")], timeout=300)
-    level = json.loads((tmp_path / "b" / "summary.json").read_text())["levels"][0]
-    assert level["reason"] == "DIVERGED_STALLED" and level["alternations"] < 12, level
+    history = json.loads((tmp_path / "b" / "summary.json").read_text())["history"]
+    assert any(max(h["steps"]) == 0 for h in history), [h["steps"] for h in history]
 
 
 @pytest.mark.parametrize("args, text", [

@@ -23,12 +23,11 @@ import hashlib
 import json
 import os
 
-import h5py
 import numpy as np
 from petsc4py import PETSc
 
 from .atomic import write_text
-from .fields import LevelWriter
+from .fields import LevelWriter, open_h5
 
 CHECKPOINT = "checkpoint.json"
 # parameters that do not change the fields (where and how the results are shown)
@@ -88,7 +87,7 @@ def load_named(path: str, level, targets: dict) -> None:
     """Scalar node fields of a checkpoint into the given vectors (name: vector), each rank
     reading its owned block.  Collective."""
     slab = tuple(slice(s, e) for s, e in reversed(level.ranges))
-    with h5py.File(path, "r", driver="mpio", comm=level.comm.tompi4py()) as f:
+    with open_h5(path, "r", level.comm.tompi4py()) as f:
         for name, vec in targets.items():
             vec.setArray(np.ascontiguousarray(f[name][slab]).ravel())
 
@@ -97,7 +96,7 @@ def load_fields(path: str, level, n_shapes: int) -> tuple[PETSc.Vec, list]:
     """V and the displacements of a finished level, each rank reading its owned block.
     Collective."""
     slab = tuple(slice(s, e) for s, e in reversed(level.ranges))
-    with h5py.File(path, "r", driver="mpio", comm=level.comm.tompi4py()) as f:
+    with open_h5(path, "r", level.comm.tompi4py()) as f:
         V = level.da.createGlobalVec()
         V.setArray(np.ascontiguousarray(f["V"][slab]).ravel())
         us = []

@@ -10,13 +10,14 @@
   (|D Phi_i|_2), ``area_i`` (|cof D Phi_i|_2, 3D only), ``energy_density_i`` (the weighted W);
 * root attributes: dimension, level, nodes, origin, spacing (x, y, z order), the parameters.
 
-Written in parallel with h5py's MPI driver: each rank writes its own block, so the files do not
-depend on the number of ranks.  Files are written under a temporary name and renamed when
-complete.
+Written in parallel with h5py's MPI driver (an h5py without it serves one rank): each rank
+writes its own block, so the files do not depend on the number of ranks.  Files are written
+under a temporary name and renamed when complete.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -25,9 +26,33 @@ import h5py
 import numpy as np
 from petsc4py import PETSc
 
+from ..errors import UserError
 from ..grid.level import Level
 from ..model.diagnostics import LevelFields
 from .atomic import PARTIAL_PREFIX, partial_name, write_text
+
+
+def check_parallel_hdf5(ranks: int) -> None:
+    """UserError unless h5py can write from ``ranks`` ranks (its MPI driver, or one rank).
+    Not collective: every rank decides the same."""
+    if ranks > 1 and not h5py.get_config().mpi:
+        raise UserError(f"this h5py was built without MPI, so {ranks} ranks cannot write the "
+                        "output: install parallel h5py (Debian: python3-h5py-mpi, as "
+                        "scripts/setup does) or run on one rank")
+
+
+def open_h5(path: str, mode: str, comm) -> h5py.File:
+    """``path`` opened by every rank of ``comm`` (an mpi4py communicator): with h5py's MPI
+    driver, or on one rank without it.  Collective."""
+    check_parallel_hdf5(comm.size)
+    if h5py.get_config().mpi:
+        return h5py.File(path, mode, driver="mpio", comm=comm)
+    return h5py.File(path, mode)
+
+
+def _collective(dset):
+    """Collective writes into ``dset`` (with h5py's MPI driver; a no-op without it)."""
+    return dset.collective if h5py.get_config().mpi else contextlib.nullcontext()
 
 
 class LevelWriter:
@@ -40,7 +65,7 @@ class LevelWriter:
         self.tmp_path = partial_name(self.h5_path)
         comm = level.comm.tompi4py()
         self.comm = comm
-        self.file = h5py.File(self.tmp_path, "w", driver="mpio", comm=comm)
+        self.file = open_h5(self.tmp_path, "w", comm)
         for key, value in attributes.items():
             self.file.attrs[key] = value
         self.node_fields: list[tuple[str, int]] = []
@@ -60,7 +85,7 @@ class LevelWriter:
         if dof > 1 and comps != dof:
             arr = np.concatenate([arr, np.zeros(arr.shape[:-1] + (comps - dof,))], axis=-1)
         data = arr if dof > 1 else arr[..., 0]
-        with dset.collective:
+        with _collective(dset):
             dset[self._node_slab()] = data
         self.node_fields.append((name, comps if dof > 1 else 1))
 
@@ -70,7 +95,7 @@ class LevelWriter:
         dset = self.file.create_dataset(name, shape=shape, dtype="f8")
         lo = [s for s, _ in lev.ranges]
         slab = tuple(slice(lo[k], lo[k] + lev.cell_shape[k]) for k in reversed(range(lev.dim)))
-        with dset.collective:
+        with _collective(dset):
             dset[slab] = values.reshape(tuple(reversed(lev.cell_shape)))
         self.cell_fields.append(name)
 

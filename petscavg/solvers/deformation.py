@@ -78,7 +78,7 @@ class DescentReport:
 
 log = logging.getLogger(__name__)
 
-_TAO_REASONS = {v: k for k, v in vars(PETSc.TAO.Reason).items() if isinstance(v, int)}
+_TAO_REASONS = {v: k for k, v in vars(compat.TAO_REASON).items() if isinstance(v, int)}
 
 
 def _lmvm_matrix_options(prefix: str) -> dict:
@@ -250,7 +250,7 @@ class DeformationSolver:
         if self.first_value is None:
             self.first_value = value
         if not math.isfinite(value):
-            return math.inf
+            return compat.FOLD_VALUE
         g.scale(self.tau[i])
         return self.tau[i] * value
 
@@ -319,7 +319,7 @@ class DeformationSolver:
         its = tao.getIterationNumber()
         step = compat.tao_step_length(tao)
         name = _TAO_REASONS.get(reason, str(reason))
-        if reason == PETSc.TAO.Reason.DIVERGED_NAN:
+        if reason == compat.TAO_REASON.DIVERGED_NAN:
             raise ConvergenceError(f"deformation {i} (-phi_): TAO {name} after {its} iterations")
         # the paper's rule on the first step of the descent: double tau when TAO took the
         # full first step, else keep the step it accepted

@@ -34,7 +34,7 @@ from .riesz import RieszMap
 
 log = logging.getLogger(__name__)
 
-_TAO_REASONS = {v: k for k, v in vars(PETSc.TAO.Reason).items() if isinstance(v, int)}
+_TAO_REASONS = {v: k for k, v in vars(compat.TAO_REASON).items() if isinstance(v, int)}
 
 
 @dataclass
@@ -184,7 +184,7 @@ class ReducedDescent:
     def _objective_gradient(self, tao, x, g) -> float:
         energy = self._evaluate(x, g)
         if not math.isfinite(energy):
-            return math.inf
+            return compat.FOLD_VALUE
         g.scale(self.scale)
         return self.scale * energy
 
@@ -232,11 +232,11 @@ class ReducedDescent:
         reason = None
         g_ref = max(h.gradient_norm for h in self.history)  # as the alternation's test
         if it.gradient_norm <= self.gtol * g_ref and decrease <= self.ftol:
-            reason = PETSc.TAO.Reason.CONVERGED_USER
+            reason = compat.TAO_REASON.CONVERGED_USER
         elif its >= self.max_it:
-            reason = PETSc.TAO.Reason.DIVERGED_MAXITS
+            reason = compat.TAO_REASON.DIVERGED_MAXITS
         elif step == 0.0:
-            reason = PETSc.TAO.Reason.DIVERGED_LS_FAILURE
+            reason = compat.TAO_REASON.DIVERGED_LS_FAILURE
         if reason is not None:
             tao.setConvergedReason(reason)
 
@@ -300,7 +300,7 @@ class ReducedDescent:
         for i, u in enumerate(self.shapes.place(self.X)):
             u.copy(us[i])
         self.shapes.reset()
-        converged = reason == PETSc.TAO.Reason.CONVERGED_USER
+        converged = reason == compat.TAO_REASON.CONVERGED_USER
         if converged:
             name = "CONVERGED_GRADIENT"
         return LevelOutcome(converged, name, len(self.history) - 1, self.evaluations,

@@ -46,20 +46,30 @@ class RieszMap:
                                                _ComponentwiseOperator(self), comm=level.comm)
         self.matrix.setUp()
 
+    def _componentwise(self, operation, x: PETSc.Vec, y: PETSc.Vec) -> None:
+        """y = the scalar ``operation`` on each displacement component of x.  The components
+        are taken from the arrays (node after node, d values each), not by the vectors'
+        block size: PETSc 3.26's LMVM hands R^-1 vectors of block size 1."""
+        d = self.level.dim
+        values = x.getArray(readonly=True).reshape(-1, d)
+        with y as out:
+            out = out.reshape(-1, d)
+            for k in range(d):
+                with self._in as component:
+                    component[:] = values[:, k]
+                operation(self._in, self._out)
+                out[:, k] = self._out.getArray(readonly=True)
+
     def apply(self, dual: PETSc.Vec, primal: PETSc.Vec) -> None:
         """primal = R^-1 dual."""
-        for k in range(self.level.dim):
-            dual.strideGather(k, self._in)
-            self.ksp.solve(self._in, self._out)
+        def solve(b: PETSc.Vec, x: PETSc.Vec) -> None:
+            self.ksp.solve(b, x)
             check_ksp(self.ksp, "H1 Riesz map (-riesz_)")
-            self._out.strideScatter(k, primal, addv=PETSc.InsertMode.INSERT_VALUES)
+        self._componentwise(solve, dual, primal)
 
     def mult(self, x: PETSc.Vec, y: PETSc.Vec) -> None:
         """y = R x."""
-        for k in range(self.level.dim):
-            x.strideGather(k, self._in)
-            self.scalar.mult(self._in, self._out)
-            self._out.strideScatter(k, y, addv=PETSc.InsertMode.INSERT_VALUES)
+        self._componentwise(self.scalar.mult, x, y)
 
     def inner(self, a: PETSc.Vec, b: PETSc.Vec) -> float:
         """(a, b)_sigma for displacements a, b."""
