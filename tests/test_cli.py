@@ -586,3 +586,24 @@ def test_level_by_dimension():
     params = Parameters(level=5, coarse_level=3)
     params.resolve_level(3)
     assert params.level == 5
+
+
+def test_h5py_without_mpi_serves_one_rank_and_refuses_more(monkeypatch, tmp_path):
+    """An h5py built without MPI (PyPI's): one rank writes with h5py's default driver; on
+    more ranks the run is refused at once, in one line, before any level is computed."""
+    import types
+
+    from petscavg.errors import UserError
+    from petscavg.output import fields
+
+    serial = types.SimpleNamespace(get_config=lambda: types.SimpleNamespace(mpi=False),
+                                   File=fields.h5py.File)
+    monkeypatch.setattr(fields, "h5py", serial)
+    fields.check_parallel_hdf5(1)
+    with fields.open_h5(str(tmp_path / "one.h5"), "w", types.SimpleNamespace(size=1)) as f:
+        f["x"] = np.arange(3.0)
+    with pytest.raises(UserError, match="built without MPI, so 2 ranks cannot write"):
+        fields.check_parallel_hdf5(2)
+    with pytest.raises(UserError, match="built without MPI"):
+        fields.open_h5(str(tmp_path / "two.h5"), "w", types.SimpleNamespace(size=2))
+    assert not (tmp_path / "two.h5").exists()
