@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if not PETSc.Options().hasName("options_left"):
         # the run names the options no solver read itself, in one line: PETSc's own list at
-        # exit (printed by default by its debug builds) would repeat it
+        # exit (which PETSc 3.26 prints by default) would repeat it
         PETSc.Options()["options_left"] = "0"
     from .cli import run
 
