@@ -23,20 +23,22 @@ on 1 rank 1012, 1549, 2088, on 2 ranks 668, 952, 1239, with 3 on 4 ranks (2 core
 934, 89 (within 2.2 % of every point); rounded up to 2100, 1000, 100 the estimate lies 2-9
 % above each.  (Before: a, b, r = 2000, 500, 640; before the LMVM and interpolation changes
 of ``solvers/deformation.py`` and ``grid/level.py``: 2200, 900, 750, fitted on generated
-cylinders.)  The 2D constants are those of the earlier fit (an estimate above what the
-leaner kernels need).
+cylinders.)
 
-The 2D constants were measured (peak RSS, ``/usr/bin/time -v``) on the generated bars with
+The 2D constants are those of the earlier fit, an estimate above what the leaner kernels
+need.  They were measured (peak RSS, ``/usr/bin/time -v``) on the generated bars with
 Debian's PETSc 3.18 and ``-h0 elastic``, ``-max_it 3 -figures 0`` (more alternations do not
 raise the peak): levels 7, 8 and 9 with 2 shapes, level 7 with 4 shapes, level 8 on 2 ranks
 (MiB: 296, 482, 1193, 333 and 396 on 2 ranks), and B, a, b and r fitted to these (with the
 3D points of that time) and rounded up, so that the estimate lies 5-20 % above what was
-measured.  The tangent initial Hessian
-(``-h0 tangent``, the 2D default) adds t_d n bytes per node, distributed: its coupled dof-d
-matrix and the metric it starts from, their multigrid levels and the stencil of a renewal,
-per shape (2D: measured 860 MiB against 625 estimated without it for five 257^2 shapes on 2
-ranks, i.e. 1490 bytes per node and shape; t_2 = 1600).  The pictures and surfaces that
-the ranks draw afterwards and large source images are not counted.
+measured.
+
+The tangent initial Hessian (``-h0 tangent``, the 2D default) adds t_d n bytes per node,
+distributed: its coupled dof-d matrix and the metric it starts from, their multigrid levels
+and the stencil of a renewal, per shape (2D: measured 860 MiB against 625 estimated without
+it for five 257^2 shapes on 2 ranks, i.e. 1490 bytes per node and shape; t_2 = 1600; 3D:
+``TANGENT_PER_NODE``).  The pictures and surfaces that the ranks draw afterwards and large
+source images are not counted.
 
 Not collective: pure Python (plus ``/proc`` and the cgroup files for what is available).
 """

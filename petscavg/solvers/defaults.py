@@ -1,10 +1,10 @@
 """Solver defaults that the command line overrides, without touching the options database.
 
 A few defaults have no petsc4py setter (the smoothers of PCMG's levels, TAO's line-search
-type before the line search exists), so they are given as
-options: :func:`solver_defaults` adds those the user did not give while the solver reads
-its options and sets itself up, and removes them afterwards, so that they never leak into
-another solver or into ``-options_left``.
+type before the line search exists), so they are given as options: :func:`solver_defaults`
+adds those the user did not give while the solver reads its options and sets itself up, and
+removes them afterwards, so that they never leak into another solver or into
+``-options_left``.
 """
 
 from __future__ import annotations

@@ -103,9 +103,8 @@ def _vcycle(prefix: str, operator: PETSc.Mat, level: Level, levels: int, dof: in
 
     The coarse operators are Galerkin's, P^T A P level by level (:func:`galerkin_levels`).
     The smoothers of the levels exist only once PCMG is set up: their defaults are given as
-    options.  Smoothers that do not depend on the
-    partition (parallel SOR is block-local, and Chebyshev estimates eigenvalues from a random
-    right-hand side), so that the descent directions are the same on any number of ranks:
+    options.  Smoothers that do not depend on the partition (parallel SOR is block-local,
+    and Chebyshev estimates eigenvalues from a random right-hand side), so that the descent directions are the same on any number of ranks:
     damped (point-block) Jacobi.  Its damping keeps the smoother contracting where the
     operator is mass-like (the Gauss-Newton and rank-one terms of the models): the largest
     eigenvalue of D^-1 M for the Q1 mass matrix is 9/4 on squares and 27/8 on cubes, so
