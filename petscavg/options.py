@@ -59,14 +59,16 @@ OPTIONS = [
     ("h0", str, "auto", "initial Hessian of the LMVM descent: tangent (R scaled by -h0_scale "
      "plus a model of the shape's Hessian at its current deformation, renewed every "
      "-h0_renew alternations: the parts of known sign of the Hessian of W and the "
-     "Gauss-Newton term of the mismatch along grad V o Phi_i, components coupled), elastic "
+     "Gauss-Newton term of the mismatch along grad V o Phi_i, components coupled), trace "
+     "(elastic with the stiffness at the current deformation, the tangent model's trace per "
+     "component, renewed every -h0_renew alternations: elastic's memory), elastic "
      "(R scaled plus the elastic stiffness and the Gauss-Newton term at the identity, on "
      "every component), anisotropic (elastic with the Gauss-Newton term as the tensor "
      "grad v_i grad v_i^T), metric (the H1 metric R of (7.4), the paper's) or auto: tangent "
      "in 2D, elastic in 3D and with -descent reduced"),
     ("h0_scale", float, 1.0, "weight of the metric R in -h0 tangent, elastic and anisotropic"),
-    ("h0_renew", int, 0, "-h0 tangent: alternations between renewals of the model (also "
-     "renewed after each checkpoint); 0: 4 in 2D, 20 in 3D"),
+    ("h0_renew", int, 0, "-h0 tangent and trace: alternations between renewals of the model "
+     "(also renewed after each checkpoint); 0: 4 (tangent in 3D: 20)"),
     ("det_floor", float, -1.0, "a trial step of a shape's descent whose smallest det D Phi "
      "falls below this fraction of the smallest det where the descent started is rejected "
      "like a fold (0: none; -1: 0.75 with -h0 elastic and anisotropic, and with tangent in "
@@ -226,8 +228,9 @@ class Parameters:
         return "tangent" if dim == 2 and self.descent != "reduced" else "elastic"
 
     def h0_renew_for(self, dim: int) -> int:
-        """Alternations between renewals of the tangent model, with 0 resolved: 4 in 2D,
-        20 in 3D.  Measured with -h0 tangent on two KiTS19 kidneys (2 ranks): at 33^3
+        """Alternations between renewals of the tangent and the trace model, with 0
+        resolved: 4, and 20 for the tangent model in 3D (the trace model's renewal is an
+        assembly of elastic's scalar operator).  Measured with -h0 tangent on two KiTS19 kidneys (2 ranks): at 33^3
         (-level 5) every 4, 8, 16, 32 alternations converged in 122, 101, 90, 82 (55.1, 39.3,
         30.8, 26.6 s), at the same energy and Dice; on 65^3 (levels 5 and 6) every 20 took
         524.6 s against 929.6 s to the 200-alternation cap, to about the same energy
@@ -235,18 +238,18 @@ class Parameters:
         6 at the cap, which every 4 converges."""
         if self.h0_renew:
             return self.h0_renew
-        return 4 if dim == 2 else 20
+        return 20 if dim == 3 and self.h0_for(dim) == "tangent" else 4
 
     def det_floor_for(self, h0: str, dim: int) -> float:
         """The det floor of the descents, with -1 resolved for the initial Hessian ``h0`` in
         dimension ``dim``: 0.75 for the models at the identity (elastic, anisotropic), which
         do not see the volume term's barrier and overshoot towards det = 0 where a shape is
-        compressed, and for the tangent model in 3D, where it was faster too; none for the
+        compressed, for the trace model, which sees a d-th of it on the volume change, and for the tangent model in 3D, where it was faster too; none for the
         tangent model in 2D and for the metric (the paper's scheme).  Measured in
         ``DEFAULT_DET_FLOOR``'s comment."""
         if self.det_floor >= 0:
             return self.det_floor
-        if h0 in ("elastic", "anisotropic") or (h0 == "tangent" and dim == 3):
+        if h0 in ("elastic", "anisotropic", "trace") or (h0 == "tangent" and dim == 3):
             return DEFAULT_DET_FLOOR
         return 0.0
 
@@ -318,12 +321,12 @@ class Parameters:
             raise UserError(f"-average_boundary {self.average_boundary}: expected one or natural")
         if self.composition not in ("q1", "c1"):
             raise UserError(f"-composition {self.composition}: expected q1 or c1")
-        if self.h0 not in ("auto", "tangent", "elastic", "anisotropic", "metric"):
-            raise UserError(f"-h0 {self.h0}: expected auto, tangent, elastic, anisotropic or "
-                            "metric")
-        if self.h0 == "tangent" and self.descent == "reduced":
-            raise UserError("-h0 tangent is renewed between the alternations of -descent lmvm "
-                            "or sd; -descent reduced takes elastic, anisotropic or metric")
+        if self.h0 not in ("auto", "tangent", "trace", "elastic", "anisotropic", "metric"):
+            raise UserError(f"-h0 {self.h0}: expected auto, tangent, trace, elastic, anisotropic "
+                            "or metric")
+        if self.h0 in ("tangent", "trace") and self.descent == "reduced":
+            raise UserError(f"-h0 {self.h0} is renewed between the alternations of -descent "
+                            "lmvm or sd; -descent reduced takes elastic, anisotropic or metric")
         if not (self.det_floor == -1 or 0 <= self.det_floor < 1):
             raise UserError(f"-det_floor {self.det_floor:g}: expected a fraction in [0, 1) "
                             "(or -1: the default of -h0)")

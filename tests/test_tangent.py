@@ -364,3 +364,65 @@ def test_update_renews_every_level_of_the_v_cycle(d):
     for obj in (previous, x, ours, fresh, model):
         obj.destroy()
     lev.destroy()
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_trace_stiffness_is_the_tangent_models_trace_per_component(d):
+    """-h0 trace's stiffness at a Gauss point is the weight times tr C(F) / d of the tangent
+    model at F = Id + D u (compressed, stretched and sheared points, with and without the
+    area term), and at the identity the stretch modulus of -h0 elastic, 8 a1 + 8 a3."""
+    from petscavg.kernels.tangent import trace_stiffness
+
+    rng = np.random.default_rng(d)
+    nc, nq, ncell, nodes = 2**d, 2**d, 6, 40
+    corner = rng.integers(0, nodes, size=(ncell, nc))
+    dN = rng.standard_normal((nq, nc, d))
+    weight = rng.random((ncell, nq))
+    for params in ((1e8, 0.0, 1e7, 4, 4, R, S), (1.0, 0.5, 2.0, 3, 4, 1.5, 2.5)):
+        for scale in (0.05, 0.2):
+            ug = scale * rng.standard_normal((nodes, d))
+            F = np.eye(d) + np.einsum("eck,qci->eqki", ug[corner], dN)
+            expected = weight * np.trace(tangent_model(F, params), axis1=-2, axis2=-1) / d
+            got = trace_stiffness(ug, corner, dN, weight, params)
+            np.testing.assert_allclose(got, expected, rtol=1e-12)
+        assert np.ptp(got / weight) > 0.1 * np.max(got / weight)  # the points differ
+    defaults = (1e10, 0.0, 1e10, 4, 4, R, S)
+    identity = trace_stiffness(np.zeros((nodes, d)), corner, dN, np.ones((ncell, nq)), defaults)
+    np.testing.assert_allclose(identity, 8e10 + 8e10, rtol=1e-14)
+
+
+@pytest.mark.mpi
+def test_trace_model_update_renews_its_v_cycle():
+    """-h0 trace renews its scalar operator in place: after an update the matrix is that of
+    a model built afresh at the new stiffness, every coarse level its P^T A P, and the
+    V-cycle gives the same numbers bit for bit as one set up afresh."""
+    from petscavg.solvers.riesz import SAFE_DAMPING, RieszMap
+
+    lev = create_hierarchy(PETSc.COMM_WORLD, 3, 2, 4)[-1]
+    ncell, nq = lev.corner.shape[0], lev.wq.shape[0]
+    rng = np.random.default_rng(PETSc.COMM_WORLD.getRank())
+    mass = np.full((ncell, nq), 3.0)
+    model = RieszMap(lev, 0.05, scale=1.0, model=(mass, 1.0), damping=SAFE_DAMPING)
+    pc = model.ksp.getPC()
+    x = lev.dav.createGlobalVec()
+    x.setArray(np.cos(np.arange(x.getLocalSize()) + x.getOwnershipRange()[0]))
+    ours, fresh = x.duplicate(), x.duplicate()
+    previous = galerkin_chain(pc, model.scalar)
+    for _ in range(2):
+        stiff = 10.0 ** rng.uniform(0, 6, size=(ncell, nq))  # a barrier's spread
+        model.update((mass, stiff))
+        reference = RieszMap(lev, 0.05, scale=1.0, model=(mass, stiff), damping=SAFE_DAMPING)
+        assert relative_difference(model.scalar, reference.scalar) == 0.0
+        chain = galerkin_chain(pc, model.scalar)
+        coarse, _ = pc.getMGCoarseSolve().getOperators()
+        assert relative_difference(previous, chain) > 1e-2  # the update changed the levels
+        assert relative_difference(coarse, chain) <= 1e-12
+        model.apply(x, ours)
+        reference.apply(x, fresh)
+        assert np.array_equal(ours.getArray(), fresh.getArray())
+        for obj in (previous, reference):
+            obj.destroy()
+        previous = chain
+    for obj in (previous, x, ours, fresh, model):
+        obj.destroy()
+    lev.destroy()

@@ -245,3 +245,76 @@ def coupled_stencil(ug: np.ndarray, corner: np.ndarray, x0: np.ndarray, xq: np.n
                      np.asarray(box_lo, dtype=np.int64), np.asarray(box_shape, dtype=np.int64),
                      float(h), int(n), material, cell_row, corner_row, offset, stencil)
     return stencil
+
+
+@njit(**_OPTS)
+def _trace_stiffness(ug, corner, dN, stiff, material, out):
+    a1, a2, a3, hp, hq, r, s, rc, sc = material
+    ncell, nc = corner.shape
+    nq, d = dN.shape[0], ug.shape[1]
+    F = np.empty((d, d))
+    cof = np.empty((d, d))
+    for e in range(ncell):
+        for q in range(nq):
+            for k in range(d):
+                for i in range(d):
+                    acc = 1.0 if k == i else 0.0
+                    for a in range(nc):
+                        acc += ug[corner[e, a], k] * dN[q, a, i]
+                    F[k, i] = acc
+            if d == 2:
+                cof[0, 0], cof[0, 1], cof[1, 0], cof[1, 1] = F[1, 1], -F[1, 0], -F[0, 1], F[0, 0]
+            else:
+                for k in range(3):
+                    k1, k2 = (k + 1) % 3, (k + 2) % 3
+                    for i in range(3):
+                        j1, j2 = (i + 1) % 3, (i + 2) % 3
+                        cof[k, i] = F[k1, j1] * F[k2, j2] - F[k1, j2] * F[k2, j1]
+            i1 = 0.0
+            i2 = 0.0
+            det = 0.0
+            for k in range(d):
+                det += F[0, k] * cof[0, k]
+                for i in range(d):
+                    i1 += F[k, i] * F[k, i]
+                    i2 += cof[k, i] * cof[k, i]
+            f1, f2 = _slopes(i1 - d, a1, hp)
+            if d == 2 and a2 != 0.0:
+                g1, g2 = _slopes(i1 - d, a2, hq)
+                f1 += g1
+                f2 += g2
+            trace = 2.0 * f1 * d * d + 4.0 * f2 * i1
+            trace += a3 * _gamma_second(max(det, 1e-3), r, s, rc, sc) * i2
+            if d == 3 and a2 != 0.0:
+                g1, g2 = _slopes(i2 - 3.0, a2, hq)
+                trace += 2.0 * g1 * i1 * d * d
+                norm2 = 0.0  # |d I2 / dF|^2, d I2 / dF = 2 (I1 F - F F^T F)
+                for k in range(3):
+                    for i in range(3):
+                        acc = 0.0
+                        for m in range(3):
+                            fft = 0.0
+                            for j in range(3):
+                                fft += F[k, j] * F[m, j]
+                            acc += fft * F[m, i]
+                        t = 2.0 * (i1 * F[k, i] - acc)
+                        norm2 += t * t
+                trace += g2 * norm2
+            out[e, q] = stiff[e, q] * trace / d
+
+
+def trace_stiffness(ug: np.ndarray, corner: np.ndarray, dN: np.ndarray, stiff: np.ndarray,
+                    params) -> np.ndarray:
+    """The tangent model reduced to one stiffness per Gauss point: ``stiff`` (ncell, nq)
+    times tr C(F) / d, C = ``elasticity.tangent_model`` at F = Id + D u (``ug`` ghosted,
+    (nodes, d)).  At the identity tr C / d is the stretch modulus of -h0 elastic (8 a1 + 8 a3
+    for the defaults); where a region is compressed it grows with the barrier's
+    a3 Gamma''(det) |cof F|^2 / d, which the model at the identity does not see."""
+    ncell = corner.shape[0]
+    a1, a2, a3, p, q, r, s = map(float, params)
+    material = (a1, a2, a3, 0.5 * p, 0.5 * q, r, s, exponent_code(r), exponent_code(s))
+    out = np.empty((ncell, dN.shape[0]))
+    _trace_stiffness(np.ascontiguousarray(ug, dtype=float), corner, dN,
+                     np.ascontiguousarray(np.broadcast_to(stiff, out.shape), dtype=float),
+                     material, out)
+    return out

@@ -28,7 +28,7 @@ from ..grid.level import Level
 from ..errors import UserError
 from ..kernels import assembly, smooth
 from ..kernels.elasticity import density
-from ..kernels.tangent import coupled_stencil
+from ..kernels.tangent import coupled_stencil, trace_stiffness
 from ..kernels.fem import (cell_values, corner_volume, fold_cells, gradient_norm2,
                            lowest_det_of)
 
@@ -175,14 +175,19 @@ class LevelProblem:
         w = density(F, self.material)
         return float((w[0] - 2.0 * w[1] + w[2]) / t**2)
 
-    def hessian_model(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+    def hessian_model(self, i: int, u: PETSc.Vec | None = None) -> tuple:
         """Weights (mass, stiffness) at the Gauss points of a model of the Hessian of shape i's
         objective lambda_i W_i + gamma/n F_i at the identity: the elastic stiffness
         lambda_i c omega_i (c the stretch modulus) and the Gauss-Newton term of the mismatch,
         2 gamma / (n eps) (va + vb) |grad v_i|^2 (grad v o Phi_i is close to grad v_i where
-        the shapes match)."""
+        the shapes match).  With ``u`` the stiffness is at the deformation x + u, lambda_i
+        omega_i tr C(D Phi) / d with C the tangent model's (``trace_stiffness``), which is c
+        at the identity.  Collective then."""
         w, stiff = self._hessian_weights(i)
         lev = self.level
+        if u is not None:
+            stiff = trace_stiffness(lev.ghosted(u, dof=lev.dim), lev.corner, lev.dN,
+                                    self.weights[i] * self._point_omega(i), self.material)
         return w * gradient_norm2(self.v_nodes[i], lev.corner, lev.dN), stiff
 
     def _hessian_weights(self, i: int) -> tuple[np.ndarray, np.ndarray]:

@@ -18,6 +18,10 @@ turns it into a direction:
   mismatch.  R alone is a poor model where the material is stiff: the direction R^-1 dE then
   concentrates where the stress does, the energy along it follows its slope only for moves below 1e-4 h,
   and the line searches stall (measured on the bars' 17^2 and 33^2 levels).
+* ``-h0 trace``: the elastic model with its stiffness at the current deformation,
+  lambda_i omega_i tr C(D Phi_i) / d (C the tangent model's; the stretch modulus c at the
+  identity), renewed like the tangent model: it sees the volume term's barrier where a
+  region is compressed, at the memory of the elastic model (one scalar operator).
 * ``-h0 metric``: H_i = R, the paper's choice.
 
 Each elastic H_i is one assembled scalar operator per shape, applied component by component
@@ -62,7 +66,7 @@ from ..errors import ConvergenceError
 from ..profiling import event
 from .checks import set_up
 from .defaults import solver_defaults
-from .riesz import CoupledModel, RieszMap, RieszPC, TangentModel
+from .riesz import SAFE_DAMPING, CoupledModel, RieszMap, RieszPC, TangentModel
 
 
 @dataclass
@@ -159,6 +163,9 @@ def initial_hessian(problem: LevelProblem, i: int, sigma: float, kind: str, scal
         return CoupledModel(lev, sigma, problem.hessian_tensor_model(i), scale=scale)
     if kind == "tangent":  # DeformationSolver puts in the model at each descent's start
         return TangentModel(lev, sigma, problem.hessian_model(i)[1], scale=scale)
+    if kind == "trace":  # ... and the stiffness at the current deformation
+        return RieszMap(lev, sigma, scale=scale, model=problem.hessian_model(i),
+                        damping=SAFE_DAMPING)
     return RieszMap(lev, sigma, scale=scale, model=problem.hessian_model(i))
 
 
@@ -200,7 +207,9 @@ class DeformationSolver:
         # -h0 tangent: the model is renewed every `renew` descents of a shape and at the
         # first descent after a restart of the histories (so that a level continued from a
         # checkpoint renews it where the uninterrupted run did)
-        self.renew_every = renew if h0 == "tangent" else 0
+        self.renew_every = renew if h0 in ("tangent", "trace") else 0
+        self._renewed_model = (self.problem.tangent_stencil if h0 == "tangent" else
+                               lambda i, u, V: self.problem.hessian_model(i, u))
         self._stale = [True] * problem.n_shapes
         if h0 != "metric":
             self.h0 = [initial_hessian(problem, i, riesz.sigma, h0, h0_scale)
@@ -288,7 +297,7 @@ class DeformationSolver:
         self.current, self.V = i, V
         if self.renew_every and (self._stale[i] or self.descents[i] % self.renew_every == 0):
             event("h0-renew").begin()
-            self.h0[i].update(self.problem.tangent_stencil(i, u, V))
+            self.h0[i].update(self._renewed_model(i, u, V))
             event("h0-renew").end()
             self._stale[i] = False
         if not math.isfinite(self.tau[i]):

@@ -28,16 +28,18 @@ class RieszMap:
     prefix = "riesz_"
 
     def __init__(self, level: Level, sigma: float, coarsest: int = 2, scale: float = 1.0,
-                 model: tuple | None = None):
+                 model: tuple | None = None, damping: dict | None = None):
         self.level = level
         self.sigma = sigma
+        self.scale = scale
         if model is None:
             self.scalar = level.weighted_operator(1.0, 0.5 * sigma**2)
         else:
             # scale R + M[m] + K[s]: the metric plus a model (m, s) of the energy's Hessian
             m, s = model
             self.scalar = level.weighted_operator(scale + m, scale * 0.5 * sigma**2 + s)
-        self.ksp = _vcycle(self.prefix, self.scalar, level, level.level - coarsest + 1)
+        self.ksp = _vcycle(self.prefix, self.scalar, level, level.level - coarsest + 1,
+                           damping=damping or DAMPING)
         self._in = level.da.createGlobalVec()
         self._out = level.da.createGlobalVec()
         # the dof-d operator as a matrix (for TAO's initial Hessian), applied per component
@@ -59,6 +61,17 @@ class RieszMap:
                     component[:] = values[:, k]
                 operation(self._in, self._out)
                 out[:, k] = self._out.getArray(readonly=True)
+
+    def update(self, model: tuple) -> None:
+        """scale R + M[m] + K[s] with a new model (m, s) in the same matrix, and the V-cycle's
+        coarse levels from it (set up again on the next solve).  Collective."""
+        m, s = model
+        self.scalar.zeroEntries()
+        self.level.add_weighted(self.scalar, self.scale + m,
+                                self.scale * 0.5 * self.sigma**2 + s)
+        self.scalar.assemble()
+        self.ksp.setOperators(self.scalar)
+        galerkin_levels(self.ksp.getPC(), self.scalar, update=True)
 
     def apply(self, dual: PETSc.Vec, primal: PETSc.Vec) -> None:
         """primal = R^-1 dual."""
