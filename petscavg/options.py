@@ -65,7 +65,7 @@ OPTIONS = [
      "(R scaled plus the elastic stiffness and the Gauss-Newton term at the identity, on "
      "every component), anisotropic (elastic with the Gauss-Newton term as the tensor "
      "grad v_i grad v_i^T), metric (the H1 metric R of (7.4), the paper's) or auto: tangent "
-     "in 2D, elastic in 3D and with -descent reduced"),
+     "in 2D, trace in 3D, elastic with -descent reduced"),
     ("h0_scale", float, 1.0, "weight of the metric R in -h0 tangent, elastic and anisotropic"),
     ("h0_renew", int, 0, "-h0 tangent and trace: alternations between renewals of the model "
      "(also renewed after each checkpoint); 0: 4 (tangent in 3D: 20)"),
@@ -148,6 +148,15 @@ _D = {name: default for name, _, default, _ in OPTIONS}
 # at the cap, 82 s, instead of converged in 43 s, to an energy lower by 1e-4): none there.
 DEFAULT_DET_FLOOR = 0.75
 
+# -h0 auto in 3D is trace (Parameters.h0_for).  Five KiTS19 left kidneys with the paper's
+# kidney model (inputs/kidneys3d.opts), default levels 5 and 6, 2 ranks, one run after the
+# other: both levels at the 200-alternation cap either way, -h0 trace to energy 6.7601e6
+# in 1407.5 s, -h0 elastic to 6.7939e6 in 1299.7 s, which trace passed at level 6's 22nd
+# alternation, about 370 s into its run (its level 5 took 235.5 s against 142.6 s: a
+# renewal costs about as much as an alternation's descents there); mean / worst Dice
+# 0.970 / 0.956 against 0.969 / 0.954.  Three cylinders at 65^3: 134.3 s against 132.0 s,
+# both levels converged to the same energy (2.5827e6).
+
 
 @dataclass
 class Parameters:
@@ -220,12 +229,15 @@ class Parameters:
         return [s.strip() for s in self.shapes.split(",") if s.strip()]
 
     def h0_for(self, dim: int) -> str:
-        """The initial Hessian -h0 names, with auto resolved: tangent in 2D; elastic in 3D
-        (where the tangent model's matrix costs 5.7 kB per node and shape) and with
-        -descent reduced."""
+        """The initial Hessian -h0 names, with auto resolved: tangent in 2D; trace in 3D
+        (where the tangent model's matrix costs 5.7 kB per node and shape: the trace model
+        is one scalar operator, as the elastic one); elastic with -descent reduced (which
+        renews nothing).  Measured in ``TRACE_3D``'s comment."""
         if self.h0 != "auto":
             return self.h0
-        return "tangent" if dim == 2 and self.descent != "reduced" else "elastic"
+        if self.descent == "reduced":
+            return "elastic"
+        return "tangent" if dim == 2 else "trace"
 
     def h0_renew_for(self, dim: int) -> int:
         """Alternations between renewals of the tangent and the trace model, with 0
