@@ -149,8 +149,8 @@ _D = {name: default for name, _, default, _ in OPTIONS}
 DEFAULT_DET_FLOOR = 0.75
 
 # -h0 auto in 3D is trace (Parameters.h0_for).  Five KiTS19 left kidneys with the paper's
-# kidney model (inputs/kidneys3d.opts), default levels 5 and 6, 2 ranks, one run after the
-# other: both levels at the 200-alternation cap either way, -h0 trace to energy 6.7601e6
+# kidney model (inputs/kidneys3d.opts), default levels 5 and 6, 2 ranks, two runs 35
+# minutes apart on an otherwise idle machine: both levels at the 200-alternation cap either way, -h0 trace to energy 6.7601e6
 # in 1407.5 s, -h0 elastic to 6.7939e6 in 1299.7 s, which trace passed at level 6's 22nd
 # alternation, about 370 s into its run (its level 5 took 235.5 s against 142.6 s: a
 # renewal costs about as much as an alternation's descents there); mean / worst Dice

@@ -331,6 +331,32 @@ def test_tangent_v_cycle_contracts_where_one_rank_one_term_dominates_cells(d):
     assert rho["metric's"] > 2.0, rho  # the test sees the failure it guards against
 
 
+def _check_renewals(lev, model, matrix: str, renewals) -> None:
+    """Renew ``model`` (its operator the attribute ``matrix``) with each ``renew()`` of
+    ``renewals`` and check, after each, that every coarse level of its V-cycle is P^T A P
+    of the new operator and that the V-cycle gives the same numbers bit for bit as the
+    ``fresh(x, y)`` that the renewal returned (a V-cycle set up afresh).  Destroys model."""
+    pc = model.ksp.getPC()
+    x = lev.dav.createGlobalVec()
+    x.setArray(np.cos(np.arange(x.getLocalSize()) + x.getOwnershipRange()[0]))
+    ours, fresh = x.duplicate(), x.duplicate()
+    previous = galerkin_chain(pc, getattr(model, matrix))
+    for renew in renewals:
+        reference, apply_fresh = renew()
+        chain = galerkin_chain(pc, getattr(model, matrix))
+        coarse, _ = pc.getMGCoarseSolve().getOperators()
+        assert relative_difference(previous, chain) > 1e-2  # the update changed the levels
+        assert relative_difference(coarse, chain) <= 1e-12
+        model.apply(x, ours)
+        apply_fresh(x, fresh)
+        assert np.array_equal(ours.getArray(), fresh.getArray())
+        for obj in (previous, reference):
+            obj.destroy()
+        previous = chain
+    for obj in (previous, x, ours, fresh, model):
+        obj.destroy()
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize("d", [2, 3])
 def test_update_renews_every_level_of_the_v_cycle(d):
@@ -342,29 +368,17 @@ def test_update_renews_every_level_of_the_v_cycle(d):
 
     lev = create_hierarchy(PETSc.COMM_WORLD, d, 2, 4 if d == 3 else 5)[-1]
     model = TangentModel(lev, 0.05, 1.0)
-    pc = model.ksp.getPC()
-    x = lev.dav.createGlobalVec()
-    x.setArray(np.cos(np.arange(x.getLocalSize()) + x.getOwnershipRange()[0]))
-    ours, fresh = x.duplicate(), x.duplicate()
-    previous = galerkin_chain(pc, model.matrix)
-    for seed in (0, 1):
-        model.update(iter(_dominated_cells_stencil(lev, seed=seed)))
-        chain = galerkin_chain(pc, model.matrix)
-        coarse, _ = pc.getMGCoarseSolve().getOperators()
-        assert relative_difference(previous, chain) > 1e-2  # the update changed the levels
-        assert relative_difference(coarse, chain) <= 1e-12
-        model.apply(x, ours)
-        reference = _vcycle("riesz_", model.matrix, lev, pc.getMGLevels(), dof=d,
-                            smoother="pbjacobi", damping=SAFE_DAMPING)
-        reference.solve(x, fresh)
-        assert np.array_equal(ours.getArray(), fresh.getArray())
-        for obj in (previous, reference):
-            obj.destroy()
-        previous = chain
-    for obj in (previous, x, ours, fresh, model):
-        obj.destroy()
-    lev.destroy()
 
+    def renewal(seed):
+        def renew():
+            model.update(iter(_dominated_cells_stencil(lev, seed=seed)))
+            reference = _vcycle("riesz_", model.matrix, lev, model.ksp.getPC().getMGLevels(),
+                                dof=d, smoother="pbjacobi", damping=SAFE_DAMPING)
+            return reference, reference.solve
+        return renew
+
+    _check_renewals(lev, model, "matrix", [renewal(0), renewal(1)])
+    lev.destroy()
 
 @pytest.mark.parametrize("d", [2, 3])
 def test_trace_stiffness_is_the_tangent_models_trace_per_component(d):
@@ -403,26 +417,13 @@ def test_trace_model_update_renews_its_v_cycle():
     rng = np.random.default_rng(PETSc.COMM_WORLD.getRank())
     mass = np.full((ncell, nq), 3.0)
     model = RieszMap(lev, 0.05, scale=1.0, model=(mass, 1.0), damping=SAFE_DAMPING)
-    pc = model.ksp.getPC()
-    x = lev.dav.createGlobalVec()
-    x.setArray(np.cos(np.arange(x.getLocalSize()) + x.getOwnershipRange()[0]))
-    ours, fresh = x.duplicate(), x.duplicate()
-    previous = galerkin_chain(pc, model.scalar)
-    for _ in range(2):
+
+    def renew():
         stiff = 10.0 ** rng.uniform(0, 6, size=(ncell, nq))  # a barrier's spread
         model.update((mass, stiff))
         reference = RieszMap(lev, 0.05, scale=1.0, model=(mass, stiff), damping=SAFE_DAMPING)
         assert relative_difference(model.scalar, reference.scalar) == 0.0
-        chain = galerkin_chain(pc, model.scalar)
-        coarse, _ = pc.getMGCoarseSolve().getOperators()
-        assert relative_difference(previous, chain) > 1e-2  # the update changed the levels
-        assert relative_difference(coarse, chain) <= 1e-12
-        model.apply(x, ours)
-        reference.apply(x, fresh)
-        assert np.array_equal(ours.getArray(), fresh.getArray())
-        for obj in (previous, reference):
-            obj.destroy()
-        previous = chain
-    for obj in (previous, x, ours, fresh, model):
-        obj.destroy()
+        return reference, reference.apply
+
+    _check_renewals(lev, model, "scalar", [renew, renew])
     lev.destroy()

@@ -63,6 +63,20 @@ def _gamma_second(det, r, s, rc, sc):
 
 
 @njit(cache=True, forceinline=True)
+def _di2(F, i1, out):
+    """d I2 / dF = 2 (I1 F - F F^T F) of a 3 x 3 F (I1 = |F|^2) into ``out``."""
+    for k in range(3):
+        for i in range(3):
+            acc = 0.0
+            for m in range(3):
+                fft = 0.0
+                for j in range(3):
+                    fft += F[k, j] * F[m, j]
+                acc += fft * F[m, i]
+            out[k, i] = 2.0 * (i1 * F[k, i] - acc)
+
+
+@njit(cache=True, forceinline=True)
 def _box_gradient(box, lo, shape, p, d, h, n, t, xi, grad):
     """grad of the box's Q1 interpolant at p into ``grad`` (0 along a direction where p is
     outside Omega: V is extended by a constant there); t, xi are scratch of size d."""
@@ -170,16 +184,7 @@ def _coupled_stencil(ug, corner, x0, xq, N, dN, wq, stiff, gn_w, vbox, blo, bsha
                         i2 += V[1, k, i] * V[1, k, i]
                 g1, g2 = _slopes(i2 - 3.0, a2, hq)
                 alpha += 2.0 * g1 * i1
-                # d I2 / dF = 2 (I1 F - F F^T F)
-                for k in range(3):
-                    for i in range(3):
-                        acc = 0.0
-                        for m in range(3):
-                            fft = 0.0
-                            for j in range(3):
-                                fft += F[k, j] * F[m, j]
-                            acc += fft * F[m, i]
-                        V[2, k, i] = 2.0 * (i1 * F[k, i] - acc)
+                _di2(F, i1, V[2])
                 c[2] = g2
                 nr = 3
             ws = wq[q] * stiff[e, q]
@@ -254,6 +259,7 @@ def _trace_stiffness(ug, corner, dN, stiff, material, out):
     nq, d = dN.shape[0], ug.shape[1]
     F = np.empty((d, d))
     cof = np.empty((d, d))
+    dI2 = np.empty((d, d))
     for e in range(ncell):
         for q in range(nq):
             for k in range(d):
@@ -288,18 +294,8 @@ def _trace_stiffness(ug, corner, dN, stiff, material, out):
             if d == 3 and a2 != 0.0:
                 g1, g2 = _slopes(i2 - 3.0, a2, hq)
                 trace += 2.0 * g1 * i1 * d * d
-                norm2 = 0.0  # |d I2 / dF|^2, d I2 / dF = 2 (I1 F - F F^T F)
-                for k in range(3):
-                    for i in range(3):
-                        acc = 0.0
-                        for m in range(3):
-                            fft = 0.0
-                            for j in range(3):
-                                fft += F[k, j] * F[m, j]
-                            acc += fft * F[m, i]
-                        t = 2.0 * (i1 * F[k, i] - acc)
-                        norm2 += t * t
-                trace += g2 * norm2
+                _di2(F, i1, dI2)
+                trace += g2 * np.sum(dI2 * dI2)
             out[e, q] = stiff[e, q] * trace / d
 
 
