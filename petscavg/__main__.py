@@ -117,6 +117,26 @@ def split_argv(argv: list[str]) -> CommandLine:
     return out
 
 
+def _readable_options_files(petsc_argv: list, problems: list) -> list:
+    """PETSc's argv without the options files that cannot be read, each one a problem:
+    PETSc would stop its initialisation on them with an error of its own."""
+    out = list(petsc_argv[:1])
+    k = 1
+    while k < len(petsc_argv):
+        arg = petsc_argv[k]
+        value = petsc_argv[k + 1] if k + 1 < len(petsc_argv) else None
+        if arg.lstrip("-") in ("options_file", "options_file_yaml") and value is not None \
+                and not (os.path.isfile(value) and os.access(value, os.R_OK)):
+            why = ("no such file" if not os.path.exists(value) else
+                   "a directory" if os.path.isdir(value) else "not readable")
+            problems.append(f"{arg} {value}: {why}")
+            k += 2
+            continue
+        out.append(arg)
+        k += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv if argv is None else argv)
     _find_petsc_dir()
@@ -126,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     want_help = any(a in ("-help", "--help", "-h") for a in petsc_argv[1:])
     if want_help:
         petsc_argv = [a for a in petsc_argv if a not in ("-help", "--help", "-h")]
+    petsc_argv = _readable_options_files(petsc_argv, line.problems)
     import petsc4py
 
     petsc4py.init(petsc_argv)

@@ -45,6 +45,10 @@ def test_partial_names_are_what_the_check_looks_for(tmp_path):
     (["-shapes", "bar:abc"], "angle must be a number"),
     (["-shapes", "blob:3"], "no such file"),
     (["-descent", "newton"], "-descent newton"),
+    (["-h0", "trce"], "-h0 trce: expected auto, tangent, trace"),
+    # a misspelt options file: PETSc's initialisation would stop on it with a traceback
+    (["-options_file", "inputs/kidneys3d.op"], "-options_file inputs/kidneys3d.op: no such file"),
+    (["-options_file", "."], "-options_file .: a directory"),
     # a solver option PETSc refuses when it sets the solver up: its message, no traceback
     (["-riesz_mg_levels_ksp_type", "chebyshev", "-riesz_mg_levels_ksp_chebyshev_esteig_noisy",
       "0"], "-riesz_ solver cannot be set up with these options: Chebyshev must use a noisy"),
