@@ -152,8 +152,9 @@ DEFAULT_DET_FLOOR = 0.75
 # kidney model (inputs/kidneys3d.opts), default levels 5 and 6, 2 ranks, two runs 35
 # minutes apart on an otherwise idle machine: both levels at the 200-alternation cap either way, -h0 trace to energy 6.7601e6
 # in 1407.5 s, -h0 elastic to 6.7939e6 in 1299.7 s, which trace passed at level 6's 22nd
-# alternation, about 370 s into its run (its level 5 took 235.5 s against 142.6 s: a
-# renewal costs about as much as an alternation's descents there); mean / worst Dice
+# alternation, about 370 s into its run (its level 5 took 235.5 s against 142.6 s, and on
+# 33^3 alone trace takes 1.2 times as long to the same energy: a renewal costs about as
+# much as an alternation's descents there); mean / worst Dice
 # 0.970 / 0.956 against 0.969 / 0.954.  Three cylinders at 65^3: 134.3 s against 132.0 s,
 # both levels converged to the same energy (2.5827e6).
 
