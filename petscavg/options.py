@@ -66,13 +66,14 @@ OPTIONS = [
      "every component), anisotropic (elastic with the Gauss-Newton term as the tensor "
      "grad v_i grad v_i^T), metric (the H1 metric R of (7.4), the paper's) or auto: tangent "
      "in 2D, trace in 3D, elastic with -descent reduced"),
-    ("h0_scale", float, 1.0, "weight of the metric R in -h0 tangent, elastic and anisotropic"),
+    ("h0_scale", float, 1.0, "weight of the metric R in -h0 tangent, trace, elastic and "
+     "anisotropic"),
     ("h0_renew", int, 0, "-h0 tangent and trace: alternations between renewals of the model "
      "(also renewed after each checkpoint); 0: 4 (tangent in 3D: 20)"),
     ("det_floor", float, -1.0, "a trial step of a shape's descent whose smallest det D Phi "
      "falls below this fraction of the smallest det where the descent started is rejected "
-     "like a fold (0: none; -1: 0.75 with -h0 elastic and anisotropic, and with tangent in "
-     "3D; none otherwise)"),
+     "like a fold (0: none; -1: 0.75 with -h0 elastic, trace and anisotropic, and with "
+     "tangent in 3D; none otherwise)"),
     ("stop", str, "gradient", "stopping test of a level: gradient (-gtol and -ftol) or change "
      "(the paper's: the change of (V, Phi_i) below -threshold twice)"),
     ("gtol", float, 1e-2, "converged when sqrt(g^T R^-1 g) of dE/du at the optimal V has fallen "
@@ -150,13 +151,13 @@ DEFAULT_DET_FLOOR = 0.75
 
 # -h0 auto in 3D is trace (Parameters.h0_for).  Five KiTS19 left kidneys with the paper's
 # kidney model (inputs/kidneys3d.opts), default levels 5 and 6, 2 ranks, two runs 35
-# minutes apart on an otherwise idle machine: both levels at the 200-alternation cap either way, -h0 trace to energy 6.7601e6
-# in 1407.5 s, -h0 elastic to 6.7939e6 in 1299.7 s, which trace passed at level 6's 22nd
-# alternation, about 370 s into its run (its level 5 took 235.5 s against 142.6 s, and on
-# 33^3 alone trace takes 1.2 times as long to the same energy: a renewal costs about as
-# much as an alternation's descents there); mean / worst Dice
-# 0.970 / 0.956 against 0.969 / 0.954.  Three cylinders at 65^3: 134.3 s against 132.0 s,
-# both levels converged to the same energy (2.5827e6).
+# minutes apart on an otherwise idle machine: both levels at the 200-alternation cap either
+# way, -h0 trace to energy 6.7601e6 in 1407.5 s, -h0 elastic to 6.7939e6 in 1299.7 s, which
+# trace passed at level 6's 22nd alternation, about 370 s into its run (its level 5 took
+# 235.5 s against 142.6 s, and on 33^3 alone trace takes 1.2 times as long to the same
+# energy: a renewal costs about as much as an alternation's descents there); mean / worst
+# Dice 0.970 / 0.956 against 0.969 / 0.954.  Three cylinders at 65^3: 134.3 s against
+# 132.0 s, both levels converged to the same energy (2.5827e6).
 
 
 @dataclass
@@ -233,7 +234,7 @@ class Parameters:
         """The initial Hessian -h0 names, with auto resolved: tangent in 2D; trace in 3D
         (where the tangent model's matrix costs 5.7 kB per node and shape: the trace model
         is one scalar operator, as the elastic one); elastic with -descent reduced (which
-        renews nothing).  Measured in ``TRACE_3D``'s comment."""
+        renews nothing).  Measured in the comment above :class:`Parameters`."""
         if self.h0 != "auto":
             return self.h0
         if self.descent == "reduced":
@@ -243,8 +244,8 @@ class Parameters:
     def h0_renew_for(self, dim: int) -> int:
         """Alternations between renewals of the tangent and the trace model, with 0
         resolved: 4, and 20 for the tangent model in 3D (the trace model's renewal is an
-        assembly of elastic's scalar operator).  Measured with -h0 tangent on two KiTS19 kidneys (2 ranks): at 33^3
-        (-level 5) every 4, 8, 16, 32 alternations converged in 122, 101, 90, 82 (55.1, 39.3,
+        assembly of elastic's scalar operator).  Measured with -h0 tangent on two KiTS19
+        kidneys (2 ranks): at 33^3 (-level 5) every 4, 8, 16, 32 alternations converged in 122, 101, 90, 82 (55.1, 39.3,
         30.8, 26.6 s), at the same energy and Dice; on 65^3 (levels 5 and 6) every 20 took
         524.6 s against 929.6 s to the 200-alternation cap, to about the same energy
         (8.4815e6 against 8.4763e6).  In 2D every 20 was faster but left apple-1,2's level
@@ -257,8 +258,9 @@ class Parameters:
         """The det floor of the descents, with -1 resolved for the initial Hessian ``h0`` in
         dimension ``dim``: 0.75 for the models at the identity (elastic, anisotropic), which
         do not see the volume term's barrier and overshoot towards det = 0 where a shape is
-        compressed, for the trace model, which sees a d-th of it on the volume change, and for the tangent model in 3D, where it was faster too; none for the
-        tangent model in 2D and for the metric (the paper's scheme).  Measured in
+        compressed, for the trace model, which sees a d-th of it on the volume change, and
+        for the tangent model in 3D, where it was faster too; none for the tangent model in
+        2D and for the metric (the paper's scheme).  Measured in
         ``DEFAULT_DET_FLOOR``'s comment."""
         if self.det_floor >= 0:
             return self.det_floor

@@ -295,7 +295,11 @@ def _trace_stiffness(ug, corner, dN, stiff, material, out):
                 g1, g2 = _slopes(i2 - 3.0, a2, hq)
                 trace += 2.0 * g1 * i1 * d * d
                 _di2(F, i1, dI2)
-                trace += g2 * np.sum(dI2 * dI2)
+                norm2 = 0.0
+                for k in range(3):
+                    for i in range(3):
+                        norm2 += dI2[k, i] * dI2[k, i]
+                trace += g2 * norm2
             out[e, q] = stiff[e, q] * trace / d
 
 

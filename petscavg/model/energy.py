@@ -183,19 +183,20 @@ class LevelProblem:
         the shapes match).  With ``u`` the stiffness is at the deformation x + u, lambda_i
         omega_i tr C(D Phi) / d with C the tangent model's (``trace_stiffness``), which is c
         at the identity.  Collective then."""
-        w, stiff = self._hessian_weights(i)
+        w, stiff = self._hessian_weights(i, modulus=u is None)
         lev = self.level
         if u is not None:
-            stiff = trace_stiffness(lev.ghosted(u, dof=lev.dim), lev.corner, lev.dN,
-                                    self.weights[i] * self._point_omega(i), self.material)
+            stiff = trace_stiffness(lev.ghosted(u, dof=lev.dim), lev.corner, lev.dN, stiff,
+                                    self.material)
         return w * gradient_norm2(self.v_nodes[i], lev.corner, lev.dN), stiff
 
-    def _hessian_weights(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """The Gauss-Newton weight 2 gamma / (n eps) (va + vb) of the mismatch and the elastic
-        stiffness lambda_i c omega_i, at the Gauss points."""
+    def _hessian_weights(self, i: int, modulus: bool = True) -> tuple:
+        """At the Gauss points: the Gauss-Newton weight 2 gamma / (n eps) (va + vb) of the
+        mismatch, the elastic stiffness lambda_i c omega_i (without ``modulus``: no c)."""
         va, vb = self._point_v(i)
         w = (2.0 * self.mismatch_factor / self.eps) * (va + vb)
-        return w, self.weights[i] * self.stretch_modulus() * self._point_omega(i)
+        c = self.stretch_modulus() if modulus else 1.0
+        return w, self.weights[i] * c * self._point_omega(i)
 
     def _point_v(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """va = (1 - v_i)^2 and vb = v_i^2 at the Gauss points (ncell, nq), computed when
@@ -235,8 +236,7 @@ class LevelProblem:
         lev = self.level
         ug = lev.ghosted(u, dof=lev.dim)
         vbox, blo, bshape = self._box_values(i, ug, V)
-        w, _ = self._hessian_weights(i)
-        stiff = self.weights[i] * self._point_omega(i)
+        w, stiff = self._hessian_weights(i, modulus=False)
         lo, shape = lev.cell_box()
         per_layer = int(np.prod(lev.cell_shape[:-1]))
         layers = lev.cell_shape[-1]

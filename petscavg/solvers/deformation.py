@@ -11,17 +11,18 @@ turns it into a direction:
   a tenth of the elastic stiffness below.  A model at the identity underestimates the
   curvature about 30-fold where a region is compressed (apple-1,2's stalk at det 0.3) and
   is wrong in kind there (stiff against a change of volume only).
-* ``-h0 elastic`` (default with ``-descent reduced``): H_i = R + K[lambda_i c omega_i] + M[2 gamma/(n eps) (va + vb)
-  |grad v_i|^2], the H1 metric R = M + sigma^2/2 K of (7.4) plus a model of the Hessian of the
+* ``-h0 elastic`` (default with ``-descent reduced``): H_i = R + K[lambda_i c omega_i]
+  + M[2 gamma/(n eps) (va + vb) |grad v_i|^2], the H1 metric R = M + sigma^2/2 K of (7.4) plus a model of the Hessian of the
   objective at the identity: the elastic stiffness (c the stretch modulus of W, omega_i the
   material weight, 1 in the object and delta outside) and the Gauss-Newton term of the
   mismatch.  R alone is a poor model where the material is stiff: the direction R^-1 dE then
   concentrates where the stress does, the energy along it follows its slope only for moves below 1e-4 h,
   and the line searches stall (measured on the bars' 17^2 and 33^2 levels).
-* ``-h0 trace`` (default in 3D): the elastic model with its stiffness at the current deformation,
-  lambda_i omega_i tr C(D Phi_i) / d (C the tangent model's; the stretch modulus c at the
-  identity), renewed like the tangent model: it sees the volume term's barrier where a
-  region is compressed, at the memory of the elastic model (one scalar operator).
+* ``-h0 trace`` (default in 3D): the elastic model with its stiffness at the current
+  deformation, lambda_i omega_i tr C(D Phi_i) / d (C the tangent model's; the stretch
+  modulus c at the identity), renewed like the tangent model: it sees the volume term's
+  barrier where a region is compressed, at the memory of the elastic model (one scalar
+  operator).
 * ``-h0 metric``: H_i = R, the paper's choice.
 
 Each elastic H_i is one assembled scalar operator per shape, applied component by component
@@ -204,7 +205,7 @@ class DeformationSolver:
         # the initial Hessian of each shape: the metric R, or R scaled plus a model of the
         # energy's Hessian at the identity (elastic stiffness, Gauss-Newton mismatch)
         self.h0 = [riesz] * problem.n_shapes
-        # -h0 tangent: the model is renewed every `renew` descents of a shape and at the
+        # -h0 tangent and trace: the model is renewed every `renew` descents of a shape and at the
         # first descent after a restart of the histories (so that a level continued from a
         # checkpoint renews it where the uninterrupted run did)
         self.renew_every = renew if h0 in ("tangent", "trace") else 0

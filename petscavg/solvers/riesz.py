@@ -35,9 +35,7 @@ class RieszMap:
         if model is None:
             self.scalar = level.weighted_operator(1.0, 0.5 * sigma**2)
         else:
-            # scale R + M[m] + K[s]: the metric plus a model (m, s) of the energy's Hessian
-            m, s = model
-            self.scalar = level.weighted_operator(scale + m, scale * 0.5 * sigma**2 + s)
+            self.scalar = level.weighted_operator(*self._weights(model))
         self.ksp = _vcycle(self.prefix, self.scalar, level, level.level - coarsest + 1,
                            damping=damping or DAMPING)
         self._in = level.da.createGlobalVec()
@@ -62,13 +60,17 @@ class RieszMap:
                 operation(self._in, self._out)
                 out[:, k] = self._out.getArray(readonly=True)
 
+    def _weights(self, model: tuple) -> tuple:
+        """(mass, stiffness) weights of scale R + M[m] + K[s]: the metric plus a model (m, s)
+        of the energy's Hessian."""
+        m, s = model
+        return self.scale + m, self.scale * 0.5 * self.sigma**2 + s
+
     def update(self, model: tuple) -> None:
         """scale R + M[m] + K[s] with a new model (m, s) in the same matrix, and the V-cycle's
         coarse levels from it (set up again on the next solve).  Collective."""
-        m, s = model
         self.scalar.zeroEntries()
-        self.level.add_weighted(self.scalar, self.scale + m,
-                                self.scale * 0.5 * self.sigma**2 + s)
+        self.level.add_weighted(self.scalar, *self._weights(model))
         self.scalar.assemble()
         self.ksp.setOperators(self.scalar)
         galerkin_levels(self.ksp.getPC(), self.scalar, update=True)
