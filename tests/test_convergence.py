@@ -234,10 +234,40 @@ def test_default_example_converges_on_every_level(tmp_path):
 def test_time_left_from_the_gradient_decay():
     """|g| halving every alternation at 2 s each, 1/64 of its largest value, gtol 1/256: two
     more halvings, about 4 s; a flat |g| gives no estimate."""
-    from petscavg.solvers.multilevel import _time_left
+    from petscavg.solvers.progress import time_left as _time_left
 
     norms = [2.0**-k for k in range(7)]
     assert _time_left(norms, 2.0**-8, [2.0] * 7, 100) == "  ~4 s left"
     assert _time_left(norms, 2.0**-8, [2.0] * 7, 1) == "  ~2 s left"  # capped by max_it
     assert _time_left([1.0] * 7, 1e-2, [2.0] * 7, 100) == "  (|g| not falling)"
     assert _time_left(norms, 0.1, [2.0] * 7, 100) == "  (gtol met)"
+
+
+def test_gradient_shares_name_the_inputs_that_hold_it():
+    """Largest first, as a share of the sum of squares, at most 3 and at least 5 % each."""
+    from petscavg.solvers.progress import gradient_shares
+
+    assert gradient_shares([3.0, 4.0, 0.0], ["a", "b", "c"]) == \
+        "64 % input 1 (b), 36 % input 0 (a)"
+    assert gradient_shares([1.0, 10.0, 2.0, 3.0], list("abcd")) == \
+        "88 % input 1 (b), 8 % input 3 (d)"  # c holds 3.5 %
+    assert gradient_shares([0.0, 0.0], ["a", "b"]) == ""
+
+
+def test_a_capped_level_says_which_inputs_hold_the_gradient(tmp_path):
+    """Two copies of one bar and another: the copies hold equal parts of |g|^2, the parts add
+    up to the stopping test's |g|, and the capped level's log names the inputs."""
+    out = tmp_path / "out"
+    result = run_cli(["-shapes", "bar:180,bar:180,bar:118", "-level", "4", "-coarse_level",
+                      "4", "-max_it", "3", "-figures", "0", "-outdir", str(out)], timeout=120)
+    assert result.returncode == 0, result.stderr
+    lv = _summary(out)["levels"][-1]
+    parts = lv["gradient_norm_by_shape"]
+    assert len(parts) == 3 and all(x > 0 for x in parts)
+    assert parts[0] == pytest.approx(parts[1], rel=1e-12)
+    assert parts[2] != pytest.approx(parts[0], rel=1e-3)
+    assert np.sqrt(sum(x * x for x in parts)) == pytest.approx(lv["gradient_norms"][-1],
+                                                              rel=1e-12)
+    line = next(ln for ln in result.stdout.splitlines() if "|g|^2 by input" in ln)
+    assert "input 0 (bar:180)" in line and "input 1 (bar:180)" in line
+    assert "input 2 (bar:118)" in line

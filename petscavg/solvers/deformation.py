@@ -192,6 +192,7 @@ class DeformationSolver:
         self.current = 0
         self.V: PETSc.Vec | None = None
         self.evaluations = 0
+        self.shape_gradient_norms: list = []  # of the last gradient_norm, per shape
         self.method = method
         self.steps = steps
         self.det_floor = det_floor
@@ -283,15 +284,17 @@ class DeformationSolver:
 
         With V = V*(u) this is the H1 dual norm of the derivative of the reduced energy
         min_V E, the measure of the stopping test (always in the metric R, whatever the
-        descent's initial Hessian).  Collective."""
+        descent's initial Hessian); each shape's sqrt(g_i^T R^-1 g_i) is kept in
+        ``shape_gradient_norms``.  Collective."""
         direction = self.gradient.duplicate()
-        total = 0.0
+        squares = []
         for i, u in enumerate(us):
             self.problem.shape_energy(i, u, V, grad=self.gradient)
             self.riesz.apply(self.gradient, direction)
-            total += self.gradient.dot(direction)
+            squares.append(max(self.gradient.dot(direction), 0.0))
         direction.destroy()
-        return math.sqrt(max(total, 0.0))
+        self.shape_gradient_norms = [math.sqrt(x) for x in squares]
+        return math.sqrt(sum(squares))
 
     def descend(self, i: int, u: PETSc.Vec, V: PETSc.Vec) -> DescentReport:
         """A few descent steps for shape i from u (updated in place).  Collective."""

@@ -36,6 +36,7 @@ from .alignment import initial_displacements
 from .joint import JointSegmentation
 from .reduced import ReducedDescent
 from .segmentation import segmented_fields
+from .progress import gradient_shares, time_left
 
 log = logging.getLogger(__name__)
 
@@ -84,21 +85,9 @@ class LevelSummary:
     evaluations: int = 0
     v_iterations: int = 0
     gradient_norms: list = field(default_factory=list)
-
-
-def _time_left(norms: list, gtol: float, seconds: list, left: int, window: int = 5) -> str:
-    """An estimate of the time the level still needs, from the decay of the gradient norm
-    over the last ``window`` alternations towards -gtol (at most ``left`` alternations)."""
-    if len(norms) <= window:
-        return ""
-    ratio = norms[-1] / max(norms)
-    rate = (math.log(norms[-1 - window]) - math.log(norms[-1])) / window
-    if ratio <= gtol:
-        return "  (gtol met)"
-    if not rate > 0:
-        return "  (|g| not falling)"
-    need = min(math.log(ratio / gtol) / rate, left)
-    return f"  ~{need * sum(seconds[-window:]) / window:.0f} s left"
+    # sqrt(g_i^T R^-1 g_i) of each input at the last alternation (|g| = the root of their
+    # sum of squares)
+    gradient_norm_by_shape: list = field(default_factory=list)
 
 
 def _saved(level: int | None, mid: dict | None = None) -> str:
@@ -357,7 +346,7 @@ class Averager:
                     seconds=time.perf_counter() - t0, gradient_norm=gnorm)
                 self.history.append(record)
                 seconds.append(record.seconds)
-                log.info(record.line() + _time_left(norms, prm.gtol, seconds, prm.max_it - it))
+                log.info(record.line() + time_left(norms, prm.gtol, seconds, prm.max_it - it))
                 check_interrupt(self.comm.tompi4py())
                 if self.series is not None and it % prm.monitor_output == 0:
                     fields = level_fields(level, V, inputs, masks, us, prm)
@@ -403,7 +392,8 @@ class Averager:
                                seconds=time.perf_counter() - t_level, converged=converged,
                                final_energy=energy, min_det=min_det, reason=reason,
                                evaluations=evaluations, v_iterations=v_total,
-                               gradient_norms=norms)
+                               gradient_norms=norms,
+                               gradient_norm_by_shape=list(descent.shape_gradient_norms))
         self._report(summary, "alternations")
         return V, us, inputs, masks, summary
 
@@ -414,6 +404,10 @@ class Averager:
         log.info(f"level {summary.level} ({summary.nodes}^{self.dim}): {summary.alternations} "
                  f"{unit}, {summary.evaluations} evaluations, {summary.seconds:.1f} s, "
                  f"{state} ({summary.reason}), |g|/max|g| {ratio:.1e}")
+        shares = gradient_shares(summary.gradient_norm_by_shape,
+                                 [os.path.basename(s.name) for s in self.shapes])
+        if not summary.converged and shares:
+            log.info(f"level {summary.level}: |g|^2 by input: {shares}")
 
     def _descend_level(self, level: Level, problem: LevelProblem, vsolver, riesz, V, us,
                        inputs, masks, t_level: float) -> LevelSummary:
