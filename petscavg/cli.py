@@ -245,7 +245,8 @@ def check_options(comm) -> list[str]:
 
 
 def count_and_dimension(params) -> tuple[int, int | None]:
-    """The number of inputs and their (largest) dimension, without reading them."""
+    """The number of inputs and their (largest) dimension, without reading them; a missing,
+    empty or unreadable input file is a UserError here, before the output folder exists."""
     from .inputs.memory import input_dimension
     from .inputs.shapes import GENERATORS
 
@@ -253,9 +254,11 @@ def count_and_dimension(params) -> tuple[int, int | None]:
     generated = [s for s in specs if s.partition(":")[0] in GENERATORS]
     if generated:
         return len(specs), max(2 if s.startswith("bar") else 3 for s in generated)
-    from .inputs.paths import expand_inputs
+    from .inputs.paths import check_file, expand_inputs, split_dataset
 
     files = expand_inputs(specs)
+    for path in files:
+        check_file(split_dataset(path)[0])
     return len(files), input_dimension(files)
 
 

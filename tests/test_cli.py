@@ -517,11 +517,24 @@ def test_failed_run_leaves_no_complete_summary(tmp_path, small_runs):
 
 def test_a_failed_runs_log_does_not_block_the_next(tmp_path):
     out = tmp_path / "out"
-    missing = str(tmp_path / "missing.png")
+    damaged = tmp_path / "damaged.png"
+    damaged.write_bytes(b"not an image at all")
     for _ in range(2):  # the second run is refused for its input, not for the folder
-        result = run_cli([missing, missing, "-outdir", str(out), *TINY], timeout=120)
-        _refused(result, f"{missing}: no such file")
+        result = run_cli([str(damaged), str(damaged), "-outdir", str(out), *TINY],
+                         timeout=120)
+        line = _refused(result, f"{damaged}: not a readable image")
         assert sorted(p.name for p in out.iterdir()) == ["petscavg.log"]
+        assert line in (out / "petscavg.log").read_text()
+
+
+def test_a_missing_input_is_refused_before_the_output_folder_exists(tmp_path):
+    out = tmp_path / "out"
+    there = tmp_path / "there.png"
+    there.write_bytes(b"\x89PNG")  # exists: the missing one is refused first
+    missing = str(tmp_path / "missing.png")
+    result = run_cli([str(there), missing, "-outdir", str(out), *TINY], timeout=120)
+    _refused(result, f"{missing}: no such file")
+    assert not out.exists()
 
 
 # ---------------------------------------------------------------------------------------------
