@@ -546,12 +546,14 @@ def test_memory_estimate_reproduces_the_calibration():
     each, by less than a quarter."""
     from petscavg.inputs.memory import estimate_mb
 
-    # (dim, level, ranks, shapes): MB; 3D: KiTS19 kidneys (petscavg/inputs/memory.py)
+    # (dim, level, ranks, shapes): MB; 3D: KiTS19 kidneys (petscavg/inputs/memory.py); the
+    # 5 kidneys at 65^3 and 129^3 on 2 ranks measured with the V-cycles' rows
+    # (grid/stencil.py), the others before them (at most what they take now)
     measured = {(2, 7, 1, 2): 296, (2, 8, 1, 2): 482, (2, 8, 2, 2): 396, (2, 9, 1, 2): 1193,
                 (2, 7, 1, 4): 333,
                 (3, 6, 1, 1): 1012, (3, 6, 1, 3): 1549, (3, 6, 1, 5): 2088,
-                (3, 6, 2, 1): 668, (3, 6, 2, 3): 952, (3, 6, 2, 5): 1239, (3, 6, 4, 3): 629,
-                (3, 5, 1, 5): 499, (3, 7, 2, 5): 7864}
+                (3, 6, 2, 1): 668, (3, 6, 2, 3): 952, (3, 6, 2, 5): 1214, (3, 6, 4, 3): 629,
+                (3, 5, 1, 5): 499, (3, 7, 2, 5): 7350}
     for (dim, level, ranks, shapes), mb in measured.items():
         estimate = estimate_mb(level, dim, shapes, ranks)
         assert mb <= estimate <= 1.25 * mb, (dim, level, ranks, shapes, estimate, mb)

@@ -109,7 +109,8 @@ def test_the_default_is_one_v_cycle_that_reduces_the_residual():
 @pytest.mark.parametrize("dim, level, coarsest", [(2, 5, 2), (2, 6, 3), (3, 4, 2)])
 def test_multigrid_levels_and_galerkin_coarse_operator(dim, level, coarsest):
     """PCMG has level - coarsest + 1 levels; its coarse operator has the coarse grid's size and
-    is P^T R P (Galerkin), not a rediscretisation or the fine matrix; the smoothers are the
+    is P^T R P (Galerkin) of the assembled R, not a rediscretisation or the fine operator
+    (whose rows are held in single precision); the smoothers are the
     defaults (Richardson + Jacobi); and none of the defaults given as options remains in the
     options database afterwards."""
     lev = create_hierarchy(PETSc.COMM_WORLD, dim, level, level)[0]
@@ -122,13 +123,14 @@ def test_multigrid_levels_and_galerkin_coarse_operator(dim, level, coarsest):
     coarse_op, _ = pc.getMGCoarseSolve().getOperators()
     nodes = (2**coarsest + 1) ** dim
     assert coarse_op.getSize() == (nodes, nodes)
-    reference = galerkin_chain(pc, riesz.scalar)
+    assembled = lev.weighted_operator(1.0, 0.5 * SIGMA**2)
+    reference = galerkin_chain(pc, assembled)
     assert relative_difference(coarse_op, reference) <= 1e-12
     for k in range(1, pc.getMGLevels()):
         smoother = pc.getMGSmoother(k)
         assert smoother.getType() == "richardson"
         assert smoother.getPC().getType() == "jacobi"
-    for obj in (reference, riesz):
+    for obj in (reference, assembled, riesz):
         obj.destroy()
     lev.destroy()
 
@@ -208,8 +210,9 @@ def test_v_cycles_share_the_levels_interpolations_and_match_the_dm_hierarchy(
         dim, level, user_levels):
     """Every V-cycle on a level uses the level's one set of interpolations (the same
     matrices, not copies), which are those PCMG builds from the DM: a V-cycle gives the
-    same numbers bit for bit as PCMG given the DM.  A user's -riesz_pc_mg_levels is
-    honoured (the hierarchy then has that many levels)."""
+    numbers of PCMG given the DM and the assembled operator to 1e-6 (the finest operator's
+    off-diagonal entries are single precision, ``grid/stencil.py``).  A user's
+    -riesz_pc_mg_levels is honoured (the hierarchy then has that many levels)."""
     opts = PETSc.Options()
     if user_levels is not None:
         opts["riesz_pc_mg_levels"] = user_levels
@@ -226,20 +229,23 @@ def test_v_cycles_share_the_levels_interpolations_and_match_the_dm_hierarchy(
     b = dual_vector(lev)
     b0 = lev.da.createGlobalVec()
     b.strideGather(0, b0)
-    for riesz in (metric, model):
+    for riesz, weights in ((metric, (1.0, 0.5 * SIGMA**2)),
+                           (model, model._weights((2.0, 0.3)))):
         pc = riesz.ksp.getPC()
         assert pc.getMGLevels() == levels
         for k in range(1, levels):
             assert pc.getMGInterpolation(k).handle == shared[k - 1].handle
-        reference = _dm_vcycle(riesz.scalar, lev.da, levels)
+        assembled = lev.weighted_operator(*weights)
+        reference = _dm_vcycle(assembled, lev.da, levels)
         for k in range(1, levels):  # the DM's own interpolations: equal, but not the same
             P = reference.getPC().getMGInterpolation(k)
             assert P.handle != shared[k - 1].handle and P.equal(shared[k - 1])
         ours, theirs = b0.duplicate(), b0.duplicate()
         riesz.ksp.solve(b0, ours)
         reference.solve(b0, theirs)
-        assert np.array_equal(ours.getArray(), theirs.getArray())
-        for obj in (reference, ours, theirs):
+        ours.axpy(-1.0, theirs)
+        assert 0 < ours.norm() <= 1e-6 * theirs.norm()
+        for obj in (reference, assembled, ours, theirs):
             obj.destroy()
     for obj in (b, b0, metric, model):
         obj.destroy()
@@ -355,8 +361,9 @@ def test_coupled_model_couples_the_components_by_the_tensor(dim):
     along = RieszMap(lev, SIGMA, scale=2.0, model=(w, s))
     across = RieszMap(lev, SIGMA, scale=2.0, model=(0.0, s))
     got = product(coupled, x)
-    assert np.allclose(got[:, 0], product(along, x)[:, 0], rtol=1e-12, atol=1e-12)
-    assert np.allclose(got[:, 1:], product(across, x)[:, 1:], rtol=1e-12, atol=1e-12)
+    # the scalar models hold their off-diagonal entries in single precision (grid/stencil.py)
+    assert np.allclose(got[:, 0], product(along, x)[:, 0], rtol=1e-6, atol=1e-9)
+    assert np.allclose(got[:, 1:], product(across, x)[:, 1:], rtol=1e-6, atol=1e-9)
     for op in (coupled, along, across):
         op.destroy()
 
@@ -377,6 +384,22 @@ def test_coupled_model_couples_the_components_by_the_tensor(dim):
     m0 = x0.duplicate()
     mass.mult(x0, m0)
     assert np.allclose(got[:, 1], 0.5 * 3.0 * m0.getArray(), rtol=1e-12, atol=1e-12)
-    assert np.allclose(got[:, 0], product(plain, only0)[:, 0], rtol=1e-12, atol=1e-12)
+    assert np.allclose(got[:, 0], product(plain, only0)[:, 0], rtol=1e-6, atol=1e-9)
     for obj in (coupled, plain, only0, x0, m0, x):
         obj.destroy()
+
+
+def test_a_smoother_that_needs_the_finest_matrix_is_refused_in_one_line():
+    """The finest level of the scalar V-cycles holds rows, not a matrix: SOR there is a
+    UserError naming the option, not a PETSc error at the first solve."""
+    from petscavg.errors import UserError
+
+    lev = create_hierarchy(PETSc.COMM_WORLD, 2, 4, 4)[0]
+    opts = PETSc.Options()
+    opts["riesz_mg_levels_pc_type"] = "sor"
+    try:
+        with pytest.raises(UserError, match="-riesz_mg_levels_pc_type sor: .*jacobi"):
+            RieszMap(lev, SIGMA)
+    finally:
+        del opts["riesz_mg_levels_pc_type"]
+    lev.destroy()

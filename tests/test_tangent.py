@@ -331,19 +331,28 @@ def test_tangent_v_cycle_contracts_where_one_rank_one_term_dominates_cells(d):
     assert rho["metric's"] > 2.0, rho  # the test sees the failure it guards against
 
 
-def _check_renewals(lev, model, matrix: str, renewals) -> None:
-    """Renew ``model`` (its operator the attribute ``matrix``) with each ``renew()`` of
-    ``renewals`` and check, after each, that every coarse level of its V-cycle is P^T A P
-    of the new operator and that the V-cycle gives the same numbers bit for bit as the
-    ``fresh(x, y)`` that the renewal returned (a V-cycle set up afresh).  Destroys model."""
+def _check_renewals(lev, model, matrix, renewals) -> None:
+    """Renew ``model`` (its operator the attribute named ``matrix``, or the matrix that
+    ``matrix()`` assembles) with each ``renew()`` of ``renewals`` and check, after each,
+    that every coarse level of its V-cycle is P^T A P of the new operator and that the
+    V-cycle gives the same numbers bit for bit as the ``fresh(x, y)`` that the renewal
+    returned (a V-cycle set up afresh).  Destroys model."""
     pc = model.ksp.getPC()
     x = lev.dav.createGlobalVec()
     x.setArray(np.cos(np.arange(x.getLocalSize()) + x.getOwnershipRange()[0]))
     ours, fresh = x.duplicate(), x.duplicate()
-    previous = galerkin_chain(pc, getattr(model, matrix))
+
+    def chain_of_fine():
+        A = matrix() if callable(matrix) else getattr(model, matrix).copy()
+        out = galerkin_chain(pc, A)
+        if out is not A:
+            A.destroy()
+        return out
+
+    previous = chain_of_fine()
     for renew in renewals:
         reference, apply_fresh = renew()
-        chain = galerkin_chain(pc, getattr(model, matrix))
+        chain = chain_of_fine()
         coarse, _ = pc.getMGCoarseSolve().getOperators()
         assert relative_difference(previous, chain) > 1e-2  # the update changed the levels
         assert relative_difference(coarse, chain) <= 1e-12
@@ -418,12 +427,19 @@ def test_trace_model_update_renews_its_v_cycle():
     mass = np.full((ncell, nq), 3.0)
     model = RieszMap(lev, 0.05, scale=1.0, model=(mass, 1.0), damping=SAFE_DAMPING)
 
+    current = [(mass, 1.0)]
+
+    def assembled():  # the operator whose rows the model holds, as a matrix
+        return lev.weighted_operator(*model._weights(current[0]))
+
     def renew():
         stiff = 10.0 ** rng.uniform(0, 6, size=(ncell, nq))  # a barrier's spread
         model.update((mass, stiff))
+        current[0] = (mass, stiff)
         reference = RieszMap(lev, 0.05, scale=1.0, model=(mass, stiff), damping=SAFE_DAMPING)
-        assert relative_difference(model.scalar, reference.scalar) == 0.0
+        assert np.array_equal(model.operator.rows, reference.operator.rows)
+        assert model.operator.diagonal.equal(reference.operator.diagonal)
         return reference, reference.apply
 
-    _check_renewals(lev, model, "scalar", [renew, renew])
+    _check_renewals(lev, model, assembled, [renew, renew])
     lev.destroy()

@@ -86,6 +86,7 @@ class Level:
 
         self._mass: Optional[PETSc.Mat] = None
         self._stiffness: Optional[PETSc.Mat] = None
+        self._scratch: Optional[PETSc.Mat] = None
         self._interpolations: dict = {}  # dof -> (coarse DMDAs, interpolations)
 
     # -----------------------------------------------------------------------------------------
@@ -221,16 +222,53 @@ class Level:
         mat.setValuesIJV(indptr, cc.astype(PETSc.IntType).ravel(), vals.ravel(),
                          addv=PETSc.InsertMode.ADD_VALUES, rowmap=r.astype(PETSc.IntType))
 
+    def owned_rows(self, lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray,
+                   dtype=np.float32) -> np.ndarray:
+        """The rows (owned nodes, 3^d) of the scalar operator whose owned cells' part is the
+        ``stencil`` of the node box [lo, lo + shape) (:meth:`cell_box`): each entry's
+        contributions of every rank added (the box's upper layer belongs partly to the next
+        ranks), one stencil entry at a time through a scalar local-to-global sum, then
+        rounded to ``dtype``.  Owned nodes in the order of the global vector's array.
+        Collective."""
+        d = self.dim
+        gs = np.array([s for s, _ in self.ghost_ranges])
+        inner = tuple(slice(lo[k] - gs[k], lo[k] - gs[k] + shape[k]) for k in reversed(range(d)))
+        box = stencil.reshape(tuple(int(n) for n in shape[::-1]) + (stencil.shape[1],))
+        loc, glob = self.da.createLocalVec(), self.da.createGlobalVec()
+        rows = np.empty((glob.getLocalSize(), stencil.shape[1]), dtype=dtype)
+        for o in range(stencil.shape[1]):
+            with loc as arr:
+                arr[:] = 0.0
+                arr.reshape(self.ghost_shape[::-1])[inner] = box[..., o]
+            glob.set(0.0)
+            self.da.localToGlobal(loc, glob, addv=PETSc.InsertMode.ADD_VALUES)
+            rows[:, o] = glob.getArray(readonly=True)
+        loc.destroy()
+        glob.destroy()
+        return rows
+
     def add_weighted(self, mat: PETSc.Mat, mass_weight, stiff_weight, dof: int = 1,
                      block: tuple | None = None) -> None:
         """Add M[m] + K[s] (``kernels.fem.weighted_stencil``: the weights m, s at the Gauss
         points of the owned cells, arrays or scalars) into ``mat``: the scalar operator, or
         with dof > 1 the same on every component or on the ``block`` (k, l) only
         (:meth:`add_stencil`).  Not collective (assembly is left to the caller)."""
-        lo, shape = self.cell_box()
-        stencil = weighted_stencil(mass_weight, stiff_weight, self.wq, self.N, self.dN,
-                                   self.cell_index, lo, shape)
+        lo, shape, stencil = self.weighted_stencil(mass_weight, stiff_weight)
         self.add_stencil(mat, lo, shape, stencil, dof=dof, block=block)
+
+    def weighted_stencil(self, mass_weight, stiff_weight) -> tuple:
+        """(lo, shape, stencil) of M[m] + K[s] over the owned cells (:meth:`add_weighted`)."""
+        lo, shape = self.cell_box()
+        return lo, shape, weighted_stencil(mass_weight, stiff_weight, self.wq, self.N, self.dN,
+                                           self.cell_index, lo, shape)
+
+    def scratch_matrix(self) -> PETSc.Mat:
+        """One assembled scalar 3^d-point matrix of the level for transient use (the
+        Galerkin coarse levels of V-cycles whose finest operator is a
+        ``stencil.StencilOperator``), made on first use and shared.  Collective then."""
+        if self._scratch is None:
+            self._scratch = self.da.createMat()
+        return self._scratch
 
     def weighted_operator(self, mass_weight, stiff_weight, dof: int = 1) -> PETSc.Mat:
         """The assembled M[m] + K[s] (:meth:`add_weighted`), on every component when
@@ -338,10 +376,10 @@ class Level:
             for obj in dms + mats:
                 obj.destroy()
         self._interpolations = {}
-        for obj in (self._mass, self._stiffness, self.dav, self.da):
+        for obj in (self._mass, self._stiffness, self._scratch, self.dav, self.da):
             if obj is not None:
                 obj.destroy()
-        self._mass = self._stiffness = self.dav = self.da = None
+        self._mass = self._stiffness = self._scratch = self.dav = self.da = None
 
 
 def create_hierarchy(comm, dim: int, coarse: int, fine: int) -> list[Level]:

@@ -66,6 +66,45 @@ def _weighted_stencil(mass_weight, stiff_weight, wnn, wgg, cell_row, corner_row,
                 stencil[row, offset[a, b]] += acc
 
 
+@njit(**_OPTS)
+def stencil_apply(rows, diagonal, x, ghost_shape, start, owned_shape, y):
+    """y[r] = diagonal[r] x[r] + sum_o rows[o, r] x[r + o] for the owned nodes r of a
+    3^d-point operator (the centre entry of ``rows`` is not used).
+
+    ``rows`` (3^d, owned nodes), nodes x fastest, offset o = sum_k (o_k + 1) 3^k; ``x`` the
+    ghosted array (x fastest) of shape ``ghost_shape`` (gx, gy, gz); ``start`` the owned
+    box's first node in it and ``owned_shape`` its size per axis (2D: gz = 1, oz = 1, and 9
+    entries).  A neighbour outside the ghosted array lies outside the grid, where the row's
+    entry is 0: it is skipped.  Line by line along x, each entry's loop contiguous in
+    ``rows``, ``x`` and ``y`` (vectorised); y is accumulated in float64."""
+    ns = rows.shape[0]
+    gx, gy, gz = ghost_shape[0], ghost_shape[1], ghost_shape[2]
+    ox, oy, oz = owned_shape[0], owned_shape[1], owned_shape[2]
+    for k in range(oz):
+        ck = start[2] + k
+        for j in range(oy):
+            cj = start[1] + j
+            r0 = ox * (j + oy * k)
+            base = start[0] + gx * (cj + gy * ck)
+            line = y[r0:r0 + ox]  # slices: the loops below vectorise (twice as fast)
+            xl = x[base:base + ox]
+            dl = diagonal[r0:r0 + ox]
+            for i in range(ox):
+                line[i] = dl[i] * xl[i]
+            for o in range(ns):
+                dx, dy = o % 3 - 1, (o // 3) % 3 - 1
+                dz = o // 9 - 1 if ns == 27 else 0
+                if not (0 <= cj + dy < gy and 0 <= ck + dz < gz) or o == (ns - 1) // 2:
+                    continue
+                lo = 1 if start[0] + dx < 0 else 0
+                hi = ox - 1 if start[0] + ox - 1 + dx > gx - 1 else ox
+                shift = base + dx + gx * (dy + gy * dz)
+                entry = rows[o, r0:r0 + ox]
+                xs = x[shift + lo:shift + hi]
+                for i in range(lo, hi):
+                    line[i] += entry[i] * xs[i - lo]
+
+
 def stencil_layout(cell_index: np.ndarray, lo: np.ndarray, shape: np.ndarray) -> tuple:
     """Where the cells' couplings go in a stencil over the node box [lo, lo + shape): the box
     row of each cell's lowest corner (ncell,), each corner's offset from it in rows (2^d,),

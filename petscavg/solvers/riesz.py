@@ -5,14 +5,20 @@ R = M + sigma^2/2 K on each displacement component.  The Riesz map turns the der
 vector) into the gradient (a displacement): solve R g = dE.  KSP prefix ``riesz_``; by default a
 single multigrid V-cycle (the paper: enough) with PCMG and Galerkin coarse operators on the
 level's DMDA hierarchy (its interpolations, shared by every V-cycle on the level; the
-coarse operators computed here, :func:`galerkin_levels`).
+coarse operators computed here, :func:`galerkin_levels`).  The finest operator of the scalar
+V-cycles (R and the scalar models of -h0 elastic and trace) is not a matrix but a
+``grid.stencil.StencilOperator``: preconditioners that need the matrix's entries (SOR, ILU,
+GAMG) cannot be asked for on their finest level (``-riesz_mg_levels_pc_type``), Jacobi and
+Chebyshev can.
 """
 
 from __future__ import annotations
 
 from petsc4py import PETSc
 
+from ..errors import UserError
 from ..grid.level import Level
+from ..grid.stencil import StencilOperator
 from .checks import check_ksp, set_up
 from .defaults import solver_defaults
 
@@ -23,6 +29,10 @@ class RieszMap:
     R is block diagonal (the same scalar operator on every component), so it is stored and
     solved as the scalar operator on the phase-field DMDA, applied component by component:
     d times fewer nonzeros than the coupled dof-d operator and d times less work per V-cycle.
+    The finest level is held as the rows of the owned nodes (``grid.stencil``: 116 bytes
+    per node in 3D against about 330 for an assembled matrix); the coarser levels are
+    Galerkin's, computed from the level's one scratch matrix, which every RieszMap of the
+    level shares (at set-up and at each ``update``).
     """
 
     prefix = "riesz_"
@@ -32,12 +42,14 @@ class RieszMap:
         self.level = level
         self.sigma = sigma
         self.scale = scale
-        if model is None:
-            self.scalar = level.weighted_operator(1.0, 0.5 * sigma**2)
-        else:
-            self.scalar = level.weighted_operator(*self._weights(model))
+        # the finest level as the rows of its owned nodes, the coarser ones Galerkin's from
+        # the level's scratch matrix (grid/stencil.py)
+        self.operator = StencilOperator(level)
+        self.scalar = self.operator.mat
+        scratch = self._assemble((1.0, 0.5 * sigma**2) if model is None else
+                                 self._weights(model))
         self.ksp = _vcycle(self.prefix, self.scalar, level, level.level - coarsest + 1,
-                           damping=damping or DAMPING)
+                           damping=damping or DAMPING, galerkin=scratch)
         self._in = level.da.createGlobalVec()
         self._out = level.da.createGlobalVec()
         # the dof-d operator as a matrix (for TAO's initial Hessian), applied per component
@@ -66,14 +78,23 @@ class RieszMap:
         m, s = model
         return self.scale + m, self.scale * 0.5 * self.sigma**2 + s
 
+    def _assemble(self, weights: tuple) -> PETSc.Mat:
+        """M[m] + K[s] into the operator's rows and the level's scratch matrix (returned, for
+        the coarse levels).  Collective."""
+        lo, shape, stencil = self.level.weighted_stencil(*weights)
+        self.operator.set_rows(lo, shape, stencil)
+        scratch = self.level.scratch_matrix()
+        scratch.zeroEntries()
+        self.level.add_stencil(scratch, lo, shape, stencil)
+        scratch.assemble()
+        return scratch
+
     def update(self, model: tuple) -> None:
-        """scale R + M[m] + K[s] with a new model (m, s) in the same matrix, and the V-cycle's
-        coarse levels from it (set up again on the next solve).  Collective."""
-        self.scalar.zeroEntries()
-        self.level.add_weighted(self.scalar, *self._weights(model))
-        self.scalar.assemble()
+        """scale R + M[m] + K[s] with a new model (m, s), and the V-cycle's coarse levels
+        from it (set up again on the next solve).  Collective."""
+        scratch = self._assemble(self._weights(model))
         self.ksp.setOperators(self.scalar)
-        galerkin_levels(self.ksp.getPC(), self.scalar, update=True)
+        galerkin_levels(self.ksp.getPC(), scratch, update=True)
 
     def apply(self, dual: PETSc.Vec, primal: PETSc.Vec) -> None:
         """primal = R^-1 dual."""
@@ -95,8 +116,9 @@ class RieszMap:
         return float(value)
 
     def destroy(self) -> None:
-        for obj in (self.ksp, self.matrix, self.scalar, self._in, self._out):
+        for obj in (self.ksp, self.matrix, self._in, self._out):
             obj.destroy()
+        self.operator.destroy()
 
 
 DAMPING = {2: "0.6", 3: "0.4"}  # the smoothers' Richardson scale (_vcycle)
@@ -112,7 +134,8 @@ SAFE_DAMPING = {2: "0.475", 3: "0.2375"}
 
 
 def _vcycle(prefix: str, operator: PETSc.Mat, level: Level, levels: int, dof: int = 1,
-            smoother: str = "jacobi", damping: dict = DAMPING) -> PETSc.KSP:
+            smoother: str = "jacobi", damping: dict = DAMPING,
+            galerkin: PETSc.Mat | None = None) -> PETSc.KSP:
     """One multigrid V-cycle for ``operator`` (on dof-``dof`` fields of ``level``) with the
     level's shared interpolations (:meth:`Level.interpolations`).  Collective.
 
@@ -141,8 +164,14 @@ def _vcycle(prefix: str, operator: PETSc.Mat, level: Level, levels: int, dof: in
         # after the options: -<prefix>pc_mg_levels may have changed the number of levels
         for k, interpolation in enumerate(level.interpolations(pc.getMGLevels(), dof)):
             pc.setMGInterpolation(k + 1, interpolation)
-        galerkin_levels(pc, operator)
+        galerkin_levels(pc, operator if galerkin is None else galerkin)
         set_up(ksp, prefix)
+    if galerkin is not None:  # the finest operator is a StencilOperator: no entries
+        kind = pc.getMGSmoother(pc.getMGLevels() - 1).getPC().getType()
+        if kind not in ("jacobi", "none"):
+            raise UserError(f"-{prefix}mg_levels_pc_type {kind}: the finest level of the scalar "
+                            "V-cycles is not an assembled matrix (grid/stencil.py); it takes "
+                            "jacobi (the default) or none")
     return ksp
 
 

@@ -1,0 +1,81 @@
+"""A scalar 3^d-point operator of a level held as the rows of its owned nodes, not as a
+matrix.
+
+An assembled 27-point AIJ matrix takes about 330 bytes per node in 3D (values, column indices
+and PETSc's row data); the rows here take 116: the off-diagonal entries in single precision
+(27 x 4 bytes per node, stored entry by entry, the centre unused) and the diagonal in double
+precision, computed so that each row keeps its exact sum (the diagonal is the row's sum less
+its rounded off-diagonal entries).  So the operator is exact on constants: the stiffness part
+of M[m] + K[s] has zero row sums, and rounding its entries alone would change A 1 = M 1 by
+about 1e-7 s h^(d-1) per row against m h^d, which for the smooth modes of a fine grid
+(h = 1/512, s / m = 1e8 in the models) is not small.  With the row sums kept, the error on a
+smooth u of wavelength L is the rounded entries times the differences of u, 1e-7 L / h
+relative to K u.  Applied by a compiled loop (``kernels.fem.stencil_apply``) after a ghost
+update of x; as a MATPYTHON it has ``mult`` and ``getDiagonal`` (the V-cycles' Jacobi
+smoothers), and each ``set_rows`` raises the matrix's state so that the preconditioners
+built on it are set up again.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from petsc4py import PETSc
+
+from ..kernels.fem import stencil_apply
+from .level import Level
+
+
+class StencilOperator:
+    """y = A x for a scalar operator of ``level`` given by :meth:`set_rows`.  Collective."""
+
+    def __init__(self, level: Level):
+        self.level = level
+        d = level.dim
+        self._centre = (3**d - 1) // 2
+        gs = [s for s, _ in level.ghost_ranges]
+        self._start = np.array([s - g for (s, _), g in zip(level.ranges, gs)] + [0] * (3 - d),
+                               dtype=np.int64)
+        self._ghost = np.array(list(level.ghost_shape) + [1] * (3 - d), dtype=np.int64)
+        self._owned = np.array(list(level.owned_shape) + [1] * (3 - d), dtype=np.int64)
+        self._x = level.da.createLocalVec()
+        self.diagonal = level.da.createGlobalVec()
+        self.rows = np.zeros((3**d, self.diagonal.getLocalSize()), dtype=np.float32)
+        n = self.diagonal.getLocalSize()
+        self.mat = PETSc.Mat().createPython(((n, None), (n, None)), _Context(self),
+                                            comm=level.comm)
+        self.mat.setUp()
+
+    def set_rows(self, lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray) -> None:
+        """The operator whose owned cells' part is the ``stencil`` of the node box [lo, lo +
+        shape) (``Level.weighted_stencil``).  Collective."""
+        rows = self.level.owned_rows(lo, shape, stencil, dtype=np.float64)
+        off = np.ascontiguousarray(rows.T, dtype=np.float32)  # (3^d, owned nodes)
+        off[self._centre] = 0.0
+        self.diagonal.setArray(rows.sum(axis=1) - off.sum(axis=0, dtype=np.float64))
+        self.rows = off
+        self.mat.assemble()  # a new state: the PCs on it are set up again
+
+    def mult(self, x: PETSc.Vec, y: PETSc.Vec) -> None:
+        """y = A x.  Collective."""
+        self.level.da.globalToLocal(x, self._x)
+        xg = self._x.getArray(readonly=True)
+        with y as out:
+            stencil_apply(self.rows, self.diagonal.getArray(readonly=True), xg, self._ghost,
+                          self._start, self._owned, out)
+
+    def destroy(self) -> None:
+        for obj in (self.mat, self._x, self.diagonal):
+            obj.destroy()
+
+
+class _Context:
+    """MATPYTHON context of a StencilOperator (PETSc calls ``destroy`` of a context itself)."""
+
+    def __init__(self, operator: StencilOperator):
+        self.operator = operator
+
+    def mult(self, mat, x: PETSc.Vec, y: PETSc.Vec) -> None:
+        self.operator.mult(x, y)
+
+    def getDiagonal(self, mat, d: PETSc.Vec) -> None:
+        self.operator.diagonal.copy(d)

@@ -1,0 +1,69 @@
+"""A scalar operator held as the rows of its owned nodes (``grid.stencil.StencilOperator``)
+against the assembled matrix of the same weights, on any number of ranks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from petsc4py import PETSc
+
+from petscavg.grid.level import create_hierarchy
+from petscavg.grid.stencil import StencilOperator
+
+
+def _weights(lev):
+    """Mass and stiffness weights at the Gauss points, functions of their coordinates (the
+    same on any partition), the stiffness 1e8 times the mass and varying by 1e4 (the
+    models' soft exterior)."""
+    x = lev.x0[:, None, :] + lev.xq[None, :, :]
+    r = np.linalg.norm(x - 0.5, axis=2)
+    mass = 1.0 + 0.5 * np.sin(7.0 * x[..., 0])
+    stiff = 1e8 * np.where(r < 0.3, 1.0, 1e-4) * (1.0 + 0.3 * np.cos(5.0 * x[..., 1]))
+    return mass, stiff
+
+
+def _field(lev, smooth: bool) -> PETSc.Vec:
+    x = lev.node_coordinates()
+    k = np.array([1.0, 2.0, 3.0])[: lev.dim]
+    rough = np.sin(x @ (12.9898 * np.array([3.0, 7.0, 11.0])[: lev.dim]))
+    values = np.cos(np.pi * x @ k) if smooth else rough
+    vec = lev.da.createGlobalVec()
+    vec.setArray(values)
+    return vec
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim, level", [(2, 5), (3, 4)])
+def test_rows_apply_the_assembled_operator(dim, level):
+    """A x of the rows against the assembled matrix: 1e-6 relative on a rough and on a
+    smooth x; the row sums A 1 as the assembled matrix's to 1e-13 of sum_o |a_ro| (rounding
+    the entries alone leaves 1e-7 of it); the diagonal (which takes the rounding of the
+    row's other entries) to 1e-6 of sum_o |a_ro|."""
+    lev = create_hierarchy(PETSc.COMM_WORLD, dim, level, level)[0]
+    mass, stiff = _weights(lev)
+    A = lev.weighted_operator(mass, stiff)
+    op = StencilOperator(lev)
+    lo, shape, stencil = lev.weighted_stencil(mass, stiff)
+    op.set_rows(lo, shape, stencil)
+    y, z = A.createVecLeft(), A.createVecLeft()
+    for smooth in (False, True):
+        x = _field(lev, smooth)
+        A.mult(x, y)
+        op.mat.mult(x, z)
+        z.axpy(-1.0, y)
+        assert 0 < z.norm() <= 1e-6 * y.norm(), (smooth, z.norm() / y.norm())
+    one = A.createVecRight()
+    one.set(1.0)
+    A.mult(one, y)
+    op.mat.mult(one, z)
+    size = lev.owned_rows(lo, shape, np.abs(stencil), dtype=float).sum(axis=1)
+    error = np.abs(z.getArray() - y.getArray())
+    assert np.all(error <= 1e-13 * size), (error / size).max()
+    rounded = np.abs(stencil.astype(np.float32).astype(float) - stencil).sum(axis=1)
+    assert rounded.max() > 1e-9 * np.abs(stencil).sum(axis=1).max()  # the bound means something
+    d1, d2 = A.getDiagonal(), op.mat.getDiagonal()  # it takes the off-diagonals' rounding
+    assert np.all(np.abs(d2.getArray() - d1.getArray()) <= 1e-6 * size)
+    for obj in (A, y, z, one, d1, d2):
+        obj.destroy()
+    op.destroy()
+    lev.destroy()
