@@ -255,14 +255,17 @@ def test_v_cycles_share_the_levels_interpolations_and_match_the_dm_hierarchy(
 def test_user_options_win_over_the_defaults_and_stay():
     """An option the user gave is used (not the default) and is not removed."""
     opts = PETSc.Options()
-    opts["riesz_mg_levels_pc_type"] = "sor"
+    opts["riesz_mg_levels_pc_type"] = "none"
     lev = create_hierarchy(PETSc.COMM_SELF, 2, 4, 4)[0]
-    riesz = RieszMap(lev, SIGMA)
-    pc = riesz.ksp.getPC()
-    assert pc.getMGSmoother(1).getPC().getType() == "sor"
-    assert opts.getString("riesz_mg_levels_pc_type") == "sor"
-    assert not opts.hasName("riesz_pc_mg_galerkin")
-    riesz.destroy()
+    try:
+        riesz = RieszMap(lev, SIGMA)
+        pc = riesz.ksp.getPC()
+        assert pc.getMGSmoother(1).getPC().getType() == "none"
+        assert opts.getString("riesz_mg_levels_pc_type") == "none"
+        assert not opts.hasName("riesz_pc_mg_galerkin")
+        riesz.destroy()
+    finally:
+        del opts["riesz_mg_levels_pc_type"]
     lev.destroy()
 
 

@@ -48,8 +48,12 @@ class RieszMap:
         self.scalar = self.operator.mat
         scratch = self._assemble((1.0, 0.5 * sigma**2) if model is None else
                                  self._weights(model))
-        self.ksp = _vcycle(self.prefix, self.scalar, level, level.level - coarsest + 1,
-                           damping=damping or DAMPING, galerkin=scratch)
+        try:
+            self.ksp = _vcycle(self.prefix, self.scalar, level, level.level - coarsest + 1,
+                               damping=damping or DAMPING, galerkin=scratch)
+        except UserError:
+            self.operator.destroy()
+            raise
         self._in = level.da.createGlobalVec()
         self._out = level.da.createGlobalVec()
         # the dof-d operator as a matrix (for TAO's initial Hessian), applied per component
@@ -169,6 +173,7 @@ def _vcycle(prefix: str, operator: PETSc.Mat, level: Level, levels: int, dof: in
     if galerkin is not None:  # the finest operator is a StencilOperator: no entries
         kind = pc.getMGSmoother(pc.getMGLevels() - 1).getPC().getType()
         if kind not in ("jacobi", "none"):
+            ksp.destroy()
             raise UserError(f"-{prefix}mg_levels_pc_type {kind}: the finest level of the scalar "
                             "V-cycles is not an assembled matrix (grid/stencil.py); it takes "
                             "jacobi (the default) or none")
