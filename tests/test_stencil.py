@@ -56,7 +56,7 @@ def test_rows_apply_the_assembled_operator(dim, level):
     one.set(1.0)
     A.mult(one, y)
     op.mat.mult(one, z)
-    size = lev.owned_rows(lo, shape, np.abs(stencil), dtype=float).sum(axis=1)
+    size = lev.owned_rows(lo, shape, np.abs(stencil), np.empty_like(op.rows, dtype=float))
     error = np.abs(z.getArray() - y.getArray())
     assert np.all(error <= 1e-13 * size), (error / size).max()
     rounded = np.abs(stencil.astype(np.float32).astype(float) - stencil).sum(axis=1)

@@ -223,29 +223,32 @@ class Level:
                          addv=PETSc.InsertMode.ADD_VALUES, rowmap=r.astype(PETSc.IntType))
 
     def owned_rows(self, lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray,
-                   dtype=np.float32) -> np.ndarray:
-        """The rows (owned nodes, 3^d) of the scalar operator whose owned cells' part is the
-        ``stencil`` of the node box [lo, lo + shape) (:meth:`cell_box`): each entry's
-        contributions of every rank added (the box's upper layer belongs partly to the next
-        ranks), one stencil entry at a time through a scalar local-to-global sum, then
-        rounded to ``dtype``.  Owned nodes in the order of the global vector's array.
+                   out: np.ndarray) -> np.ndarray:
+        """The rows of the owned nodes of the scalar operator whose owned cells' part is the
+        ``stencil`` (box nodes, 3^d) of the node box [lo, lo + shape) (:meth:`cell_box`):
+        each entry's contributions of every rank added (the box's upper layer belongs
+        partly to the next ranks), one entry at a time through a scalar local-to-global sum,
+        into ``out`` (3^d, owned nodes, in the order of the global vector's array; its dtype
+        rounds them).  Returns each row's sum of the entries before rounding (float64).
         Collective."""
         d = self.dim
         gs = np.array([s for s, _ in self.ghost_ranges])
         inner = tuple(slice(lo[k] - gs[k], lo[k] - gs[k] + shape[k]) for k in reversed(range(d)))
         box = stencil.reshape(tuple(int(n) for n in shape[::-1]) + (stencil.shape[1],))
         loc, glob = self.da.createLocalVec(), self.da.createGlobalVec()
-        rows = np.empty((glob.getLocalSize(), stencil.shape[1]), dtype=dtype)
+        sums = np.zeros(glob.getLocalSize())
         for o in range(stencil.shape[1]):
             with loc as arr:
                 arr[:] = 0.0
                 arr.reshape(self.ghost_shape[::-1])[inner] = box[..., o]
             glob.set(0.0)
             self.da.localToGlobal(loc, glob, addv=PETSc.InsertMode.ADD_VALUES)
-            rows[:, o] = glob.getArray(readonly=True)
+            entry = glob.getArray(readonly=True)
+            sums += entry
+            out[o] = entry
         loc.destroy()
         glob.destroy()
-        return rows
+        return sums
 
     def add_weighted(self, mat: PETSc.Mat, mass_weight, stiff_weight, dof: int = 1,
                      block: tuple | None = None) -> None:

@@ -48,11 +48,9 @@ class StencilOperator:
     def set_rows(self, lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray) -> None:
         """The operator whose owned cells' part is the ``stencil`` of the node box [lo, lo +
         shape) (``Level.weighted_stencil``).  Collective."""
-        rows = self.level.owned_rows(lo, shape, stencil, dtype=np.float64)
-        off = np.ascontiguousarray(rows.T, dtype=np.float32)  # (3^d, owned nodes)
-        off[self._centre] = 0.0
-        self.diagonal.setArray(rows.sum(axis=1) - off.sum(axis=0, dtype=np.float64))
-        self.rows = off
+        sums = self.level.owned_rows(lo, shape, stencil, self.rows)  # in place: no copy
+        self.rows[self._centre] = 0.0
+        self.diagonal.setArray(sums - self.rows.sum(axis=0, dtype=np.float64))
         self.mat.assemble()  # a new state: the PCs on it are set up again
 
     def mult(self, x: PETSc.Vec, y: PETSc.Vec) -> None:

@@ -25,9 +25,10 @@ on 1 rank 1012, 1549, 2088, on 2 ranks 668, 952, 1239, with 3 on 4 ranks (2 core
 of ``solvers/deformation.py`` and ``grid/level.py``: 2200, 900, 750, fitted on generated
 cylinders.)  Since the scalar V-cycles' finest operators are rows (``grid/stencil.py``, 116
 instead of about 330 bytes per node for R and each shape's model, plus one shared scratch
-matrix per level) b is 950: 5 kidneys at 65^3 on 2 ranks took 1187-1214 MiB (estimate
-1278), at 129^3 7350 (estimate 8285; 7864 before); the older points above still lie below
-the estimate (5 kidneys at 33^3 on 1 rank, 499 MiB, sets b).
+matrix per level) b is 950: 5 kidneys at 65^3 on 2 ranks took 1137 MiB (estimate 1278),
+at 129^3 7134 (estimate 8285; 7864 before), 3 kidneys at 65^3 on 1, 2 and 4 ranks 1470,
+911 and 598; the points not measured again (5 kidneys at 33^3 on 1 rank, 499 MiB, sets b)
+were measured before, at least what they take now.
 
 The 2D constants are those of the earlier fit, an estimate above what the leaner kernels
 need.  They were measured (peak RSS, ``/usr/bin/time -v``) on the generated bars with
