@@ -546,20 +546,20 @@ def test_memory_estimate_reproduces_the_calibration():
     each, by less than a quarter."""
     from petscavg.inputs.memory import estimate_mb
 
-    # (dim, level, ranks, shapes): MB; 3D: KiTS19 kidneys (petscavg/inputs/memory.py); 3
-    # kidneys at 65^3 and 5 at 65^3 and 129^3 on 2 ranks measured with the V-cycles' rows
-    # (grid/stencil.py), the others before them (at least what they take now)
+    # (dim, level, ranks, shapes): MB; 3D: KiTS19 kidneys (petscavg/inputs/memory.py), with
+    # the V-cycles' rows and the shared scratch matrix, except 3 kidneys on 2 and 4 ranks
+    # (with the rows alone: more than they take now)
     measured = {(2, 7, 1, 2): 296, (2, 8, 1, 2): 482, (2, 8, 2, 2): 396, (2, 9, 1, 2): 1193,
                 (2, 7, 1, 4): 333,
-                (3, 6, 1, 1): 1012, (3, 6, 1, 3): 1470, (3, 6, 1, 5): 2088,
-                (3, 6, 2, 1): 668, (3, 6, 2, 3): 911, (3, 6, 2, 5): 1137, (3, 6, 4, 3): 598,
-                (3, 5, 1, 5): 499, (3, 7, 2, 5): 7134}
+                (3, 6, 1, 1): 953, (3, 6, 1, 3): 1384, (3, 6, 1, 5): 1809,
+                (3, 6, 2, 1): 635, (3, 6, 2, 3): 911, (3, 6, 2, 5): 1089, (3, 6, 4, 3): 598,
+                (3, 5, 1, 5): 465, (3, 7, 2, 5): 6767}
     for (dim, level, ranks, shapes), mb in measured.items():
         estimate = estimate_mb(level, dim, shapes, ranks)
         assert mb <= estimate <= 1.25 * mb, (dim, level, ranks, shapes, estimate, mb)
-    # three generated cylinders: 1546 MB at 65^3 on 1 rank (before the rows), 5409 at 129^3
-    # on 2
-    assert 1546 <= estimate_mb(6, 3, 3, 1) <= 1.25 * 1546
+    # three generated cylinders: 1374 MB at 65^3 on 1 rank, 5409 at 129^3 on 2 (with the
+    # rows alone)
+    assert 1374 <= estimate_mb(6, 3, 3, 1) <= 1.25 * 1374
     assert 5409 <= estimate_mb(7, 3, 3, 2) <= 1.25 * 5409
     # the tangent model: two kidneys on 2 ranks, 505 MB at 33^3 and 2301 at 65^3
     assert 505 <= estimate_mb(5, 3, 2, 2, tangent=True) <= 1.25 * 505

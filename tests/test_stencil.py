@@ -67,3 +67,36 @@ def test_rows_apply_the_assembled_operator(dim, level):
         obj.destroy()
     op.destroy()
     lev.destroy()
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim, level", [(2, 5), (3, 4)])
+def test_length_and_v_system_without_a_length_matrix(dim, level):
+    """L[V] from the length's element matrix cell by cell is V^T L V - (2 V - 1)^T M 1 / (4
+    eps) with the assembled L = eps K + M / (4 eps) (to 1e-12), and the v-system built in
+    one stencil is mu L plus the mismatch terms of the assembled C1-free construction: with
+    gamma = 0 it is mu L itself (to 1e-12)."""
+    import sys
+
+    sys.path.insert(0, "tests")
+    from problems import small_problem, smooth_displacement, smooth_scalar
+
+    problem, lev, params = small_problem(dim, level, gamma=0.0, mu=0.7)
+    eps = problem.eps
+    L = lev.weighted_operator(1.0 / (4.0 * eps), eps)
+    V = smooth_scalar(lev, 3)
+    LV = V.duplicate()
+    L.mult(V, LV)
+    m1 = lev.mass_times_one()
+    expected = V.dot(LV) + (m1.sum() - 2.0 * V.dot(m1)) / (4.0 * eps)
+    assert problem.length(V) == pytest.approx(expected, rel=1e-12)
+    A, b = problem.create_vsystem()
+    us = [smooth_displacement(lev, 0.02, seed=s) for s in range(problem.n_shapes)]
+    problem.vsystem(us, A, b)
+    L.scale(params.mu)
+    A.axpy(-1.0, L)
+    assert A.norm(PETSc.NormType.FROBENIUS) <= 1e-12 * L.norm(PETSc.NormType.FROBENIUS)
+    for obj in [L, V, LV, m1, b] + us:
+        obj.destroy()
+    problem.destroy()
+    lev.destroy()

@@ -15,7 +15,7 @@ from typing import Optional
 import numpy as np
 from petsc4py import PETSc
 
-from ..kernels.fem import weighted_stencil
+from ..kernels.fem import add_element_stencil, stencil_layout, weighted_stencil
 from ..kernels.quadrature import corners, gauss_rule, q1_basis, reference_matrices
 
 
@@ -266,12 +266,19 @@ class Level:
                                            self.cell_index, lo, shape)
 
     def scratch_matrix(self) -> PETSc.Mat:
-        """One assembled scalar 3^d-point matrix of the level for transient use (the
-        Galerkin coarse levels of V-cycles whose finest operator is a
-        ``stencil.StencilOperator``), made on first use and shared.  Collective then."""
+        """One assembled scalar 3^d-point matrix of the level for transient use, made on
+        first use and shared: the phase-field system (filled anew at each v-step) and,
+        between v-steps, the fine operator from which the V-cycles whose finest level is a
+        ``stencil.StencilOperator`` compute their Galerkin coarse levels (at their set-up
+        and renewals).  Whoever fills it must not expect its values to stay.  Collective
+        then."""
         if self._scratch is None:
             self._scratch = self.da.createMat()
+            self._scratch.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
         return self._scratch
+
+    def is_scratch(self, mat: PETSc.Mat) -> bool:
+        return self._scratch is not None and mat.handle == self._scratch.handle
 
     def weighted_operator(self, mass_weight, stiff_weight, dof: int = 1) -> PETSc.Mat:
         """The assembled M[m] + K[s] (:meth:`add_weighted`), on every component when
@@ -284,18 +291,17 @@ class Level:
 
     def _element_stencil(self, element: np.ndarray) -> tuple:
         """Stencil of a constant element matrix summed over the owned cells."""
-        d = self.dim
         lo, shape = self.cell_box()
-        stencil = np.zeros((int(np.prod(shape)), 3**d))
-        cs = corners(d)
-        rel = self.cell_index - lo
-        stride = np.cumprod([1] + list(shape[:-1]))
-        for a in range(2**d):
-            rows = ((rel + cs[a]) * stride).sum(axis=1)
-            for b in range(2**d):
-                o = int(((cs[b] - cs[a] + 1) * 3 ** np.arange(d)).sum())
-                stencil[rows, o] += element[a, b]
+        stencil = np.zeros((int(np.prod(shape)), 3**self.dim))
+        self.add_element_stencil(element, lo, shape, stencil)
         return lo, shape, stencil
+
+    def add_element_stencil(self, element: np.ndarray, lo: np.ndarray, shape: np.ndarray,
+                            stencil: np.ndarray) -> None:
+        """Add a constant element matrix of every owned cell into the ``stencil`` (box
+        nodes, 3^d) of a node box [lo, lo + shape) that holds the owned cells."""
+        add_element_stencil(np.ascontiguousarray(element, dtype=float),
+                            *stencil_layout(self.cell_index, lo, shape), stencil)
 
     def _assemble_constant(self, element: np.ndarray, dof: int = 1) -> PETSc.Mat:
         dm = self.da if dof == 1 else self.dav

@@ -24,11 +24,14 @@ on 1 rank 1012, 1549, 2088, on 2 ranks 668, 952, 1239, with 3 on 4 ranks (2 core
 % above each.  (Before: a, b, r = 2000, 500, 640; before the LMVM and interpolation changes
 of ``solvers/deformation.py`` and ``grid/level.py``: 2200, 900, 750, fitted on generated
 cylinders.)  Since the scalar V-cycles' finest operators are rows (``grid/stencil.py``, 116
-instead of about 330 bytes per node for R and each shape's model, plus one shared scratch
-matrix per level) b is 950: 5 kidneys at 65^3 on 2 ranks took 1137 MiB (estimate 1278),
-at 129^3 7134 (estimate 8285; 7864 before), 3 kidneys at 65^3 on 1, 2 and 4 ranks 1470,
-911 and 598; the points not measured again (5 kidneys at 33^3 on 1 rank, 499 MiB, sets b)
-were measured before, at least what they take now.
+instead of about 330 bytes per node for R and each shape's model) and the phase-field system
+shares the level's scratch matrix, b is 800 (a fit gave 2050, 750, with r = 100 kept; rounded
+up, the estimate lies 2-11 % above each point): the same kidneys with ``-max_it 3`` on one
+level, peak MiB of the largest rank, at 65^3 with 1, 3 and 5 shapes on 1 rank 953, 1384,
+1809, with 1 and 5 on 2 ranks 635, 1089, at 33^3 with 5 on 1 rank 465, at 129^3 with 5 on 2
+ranks 6767 (7864 before); three cylinders at 65^3 on 1 rank 1374.  The length matrix went
+after these measurements (330 bytes per node less, shared): they are at least what the runs
+take now.
 
 The 2D constants are those of the earlier fit, an estimate above what the leaner kernels
 need.  They were measured (peak RSS, ``/usr/bin/time -v``) on the generated bars with
@@ -65,7 +68,7 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".vtk", ".vtu", ".msh", ".mesh"
 # B (MB)
 BASE_MB = 250.0
 # bytes per node of the finest level: a_d, b_d (distributed), r_d (on every rank), per d
-PER_NODE = {2: (1800.0, 720.0, 650.0), 3: (2100.0, 950.0, 100.0)}
+PER_NODE = {2: (1800.0, 720.0, 650.0), 3: (2100.0, 800.0, 100.0)}
 # t_d: bytes per node and shape of the tangent model (3D: 2 KiTS19 kidneys on 2 ranks,
 # -max_it 3 on one level, peak MiB of the largest rank with -h0 tangent against elastic:
 # 505 against 328 at 33^3, 2301 against 811 at 65^3, i.e. 5.2 and 5.7 kB per node and shape)

@@ -105,6 +105,33 @@ def stencil_apply(rows, diagonal, x, ghost_shape, start, owned_shape, y):
                     line[i] += entry[i] * xs[i - lo]
 
 
+@njit(**_OPTS)
+def add_element_stencil(element, cell_row, corner_row, offset, stencil):
+    """stencil[corner a of cell e, offset(a, b)] += element[a, b] for every cell (the
+    layout of :func:`stencil_layout`)."""
+    nc = corner_row.shape[0]
+    for e in range(cell_row.shape[0]):
+        for a in range(nc):
+            row = cell_row[e] + corner_row[a]
+            for b in range(nc):
+                stencil[row, offset[a, b]] += element[a, b]
+
+
+@njit(**_OPTS)
+def element_quadratic(field, corner, element):
+    """sum_e f_e^T element f_e over the cells (f_e a ghosted nodal field at the cell's
+    corners): f^T A f of the operator A assembled from one constant element matrix."""
+    ncell, nc = corner.shape
+    total = 0.0
+    for e in range(ncell):
+        for a in range(nc):
+            acc = 0.0
+            for b in range(nc):
+                acc += element[a, b] * field[corner[e, b]]
+            total += field[corner[e, a]] * acc
+    return total
+
+
 def stencil_layout(cell_index: np.ndarray, lo: np.ndarray, shape: np.ndarray) -> tuple:
     """Where the cells' couplings go in a stencil over the node box [lo, lo + shape): the box
     row of each cell's lowest corner (ncell,), each corner's offset from it in rows (2^d,),

@@ -29,8 +29,9 @@ from ..errors import UserError
 from ..kernels import assembly, smooth
 from ..kernels.elasticity import density
 from ..kernels.tangent import coupled_stencil, trace_stiffness
-from ..kernels.fem import (cell_values, corner_volume, fold_cells, gradient_norm2,
-                           lowest_det_of)
+from ..kernels.fem import (cell_values, corner_volume, element_quadratic, fold_cells,
+                           gradient_norm2, lowest_det_of)
+from ..kernels.quadrature import reference_matrices
 
 
 @dataclass
@@ -114,9 +115,10 @@ class LevelProblem:
         self.det_floor = [0.0] * self.n_shapes
         self.evaluations = 0  # of one shape's energy (computed, not remembered)
         # L[V] = V^T (eps K + M / (4 eps)) V - (2 V - 1)^T M 1 / (4 eps): the length's
-        # matrix and M 1 are all it needs (no mass or stiffness matrix of its own)
-        eps = self.eps
-        self.length_matrix = level.weighted_operator(1.0 / (4.0 * eps), eps)
+        # element matrix and M 1 are all it needs (no matrix, except the C1 v-system's)
+        eps, (m, k), h, d = self.eps, reference_matrices(level.dim), level.h, level.dim
+        self.length_element = m * h**d / (4 * eps) + eps * k * h**(d - 2)
+        self.length_matrix = level.weighted_operator(1.0 / (4.0 * eps), eps) if self.c1 else None
         self._ones = level.da.createGlobalVec()
         self._ones.set(1.0)
         self._m1 = level.mass_times_one()
@@ -409,11 +411,9 @@ class LevelProblem:
 
     def length(self, V: PETSc.Vec) -> float:
         """L[V] (without the factor mu).  Collective."""
-        av = V.duplicate()
-        self.length_matrix.mult(V, av)
-        value = V.dot(av) + (self._m1.sum() - 2.0 * V.dot(self._m1)) / (4.0 * self.eps)
-        av.destroy()
-        return float(value)
+        own = element_quadratic(self.level.ghosted(V), self.level.corner, self.length_element)
+        quadratic = self.level.comm.tompi4py().allreduce(own, op=MPI.SUM)
+        return float(quadratic + (self._m1.sum() - 2.0 * V.dot(self._m1)) / (4.0 * self.eps))
 
     def objective(self, i: int, terms: ShapeEnergy) -> float:
         """lambda_i W_i + gamma/n F_i; infinite for a fold even when lambda_i = 0."""
@@ -429,15 +429,15 @@ class LevelProblem:
     # -----------------------------------------------------------------------------------------
 
     def create_vsystem(self) -> tuple[PETSc.Mat, PETSc.Vec]:
-        """Matrix and right-hand side for :meth:`vsystem` (the C1 composition couples nodes
-        two apart: the pattern of a stencil of width 2).  Collective."""
+        """:meth:`vsystem`'s matrix (the level's scratch matrix, filled anew at each call; with
+        the C1 composition one of stencil width 2) and right-hand side.  Collective."""
         if self.c1:
             wide = self.level.da.duplicate(stencil_width=2)
             A = wide.createMat()
             wide.destroy()
             A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
             return A, self.level.da.createGlobalVec()
-        return self.length_matrix.duplicate(copy=True), self.level.da.createGlobalVec()
+        return self.level.scratch_matrix(), self.level.da.createGlobalVec()
 
     def vsystem(self, displacements: list, A: PETSc.Mat, b: PETSc.Vec) -> None:
         """Assemble the SPD system A V = b whose solution minimises E over V:
@@ -450,15 +450,10 @@ class LevelProblem:
         """
         lev = self.level
         d = lev.dim
-        # start from mu (eps K + M / 4 eps): it has the full stencil pattern, so the mismatch
-        # terms below only add into existing entries
+        A.zeroEntries()  # mu (eps K + M / 4 eps): with C1 the length matrix, else the stencil
         if self.c1:
-            A.zeroEntries()
             A.axpy(self.params.mu, self.length_matrix,
                    structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
-        else:
-            self.length_matrix.copy(A, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
-            A.scale(self.params.mu)
         b.set(0.0)
         scale = self.mismatch_factor / self.eps
         radius = 2 if self.c1 else 1
@@ -468,11 +463,15 @@ class LevelProblem:
         ghosted = [lev.ghosted(u, dof=d) for u in displacements]
         bounds = [self._bounds(ug) for ug in ghosted]
         touched = [i for i, (lo, hi) in enumerate(bounds) if not np.any(hi < lo)]
-        if touched:
-            lo = np.min([bounds[i][0] for i in touched], axis=0)
-            shape = np.max([bounds[i][1] for i in touched], axis=0) - lo + 1
+        boxes = [bounds[i] for i in touched]  # and the owned cells' box (but with C1)
+        cells = [] if self.c1 else [(lev.cell_box()[0], sum(lev.cell_box()) - 1)]
+        if boxes + cells:
+            lo = np.min([b_[0] for b_ in boxes + cells], axis=0)
+            shape = np.max([b_[1] for b_ in boxes + cells], axis=0) - lo + 1
             stencil = np.zeros((int(np.prod(shape)), (2 * radius + 1)**d))
             rhs = np.zeros(int(np.prod(shape)))
+            if cells:
+                lev.add_element_stencil(self.params.mu * self.length_element, lo, shape, stencil)
             for i in touched:
                 ug = ghosted[i]
                 if self.c1:
@@ -497,4 +496,5 @@ class LevelProblem:
         for i in range(self.n_shapes):
             self._forget(i)
         for obj in (self.length_matrix, self._ones, self._m1):
-            obj.destroy()
+            if obj is not None:
+                obj.destroy()

@@ -62,7 +62,9 @@ class PhaseFieldSolver:
         return self.iterations
 
     def destroy(self) -> None:
-        for obj in (self.ksp, self.A, self.b):
+        for obj in (self.ksp, self.b):
             obj.destroy()
+        if not self.problem.level.is_scratch(self.A):  # else the level's own
+            self.A.destroy()
         if self.boundary_rows is not None:
             self._ones.destroy()

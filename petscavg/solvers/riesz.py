@@ -32,7 +32,8 @@ class RieszMap:
     The finest level is held as the rows of the owned nodes (``grid.stencil``: 116 bytes
     per node in 3D against about 330 for an assembled matrix); the coarser levels are
     Galerkin's, computed from the level's one scratch matrix, which every RieszMap of the
-    level shares (at set-up and at each ``update``).
+    level shares (at set-up and at each ``update``) and the phase-field system fills anew
+    at each v-step (``Level.scratch_matrix``).
     """
 
     prefix = "riesz_"
