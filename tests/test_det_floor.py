@@ -110,3 +110,39 @@ def test_det_floor_refused_in_one_line(tmp_path, args, text):
     assert result.returncode == 2
     assert result.stderr.count("petscavg: error:") == 1 and text in result.stderr, result.stderr
 
+
+
+@pytest.mark.mpi
+def test_a_folding_start_is_damped_and_said_once(caplog):
+    """A start that folds (Phi = (-x, y)) is halved towards the identity until it does not
+    (twice: (0, y) still folds, det = 0), and the warning is logged by rank 0 only: the
+    same on every rank."""
+    import logging
+
+    import numpy as np
+    from petsc4py import PETSc
+
+    from petscavg.solvers.deformation import unfold
+
+    problem, lev, params = small_problem(2, 4)
+    V = lev.da.createGlobalVec()
+    V.set(1.0)
+    us = []
+    for _ in range(problem.n_shapes):
+        u = lev.dav.createGlobalVec()
+        x = lev.node_coordinates()
+        u.setArray(np.stack([-2.0 * x[:, 0], 0.0 * x[:, 1]], axis=1).ravel())
+        us.append(u)
+    with caplog.at_level(logging.WARNING, logger="petscavg"):
+        unfold(problem, us, V)
+    records = [r.getMessage() for r in caplog.records if "folds at the start" in r.getMessage()]
+    rank = PETSc.COMM_WORLD.getRank()
+    assert records == ([] if rank else [f"level 4: deformation {i} folds at the start; damped "
+                                        "by 2^-2 towards the identity"
+                                        for i in range(problem.n_shapes)])
+    x = lev.node_coordinates()
+    assert np.allclose(us[0].getArray().reshape(-1, 2)[:, 0], -0.5 * x[:, 0])
+    for obj in us + [V]:
+        obj.destroy()
+    problem.destroy()
+    lev.destroy()

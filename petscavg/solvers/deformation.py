@@ -151,7 +151,7 @@ def unfold(problem: LevelProblem, us: list, V: PETSc.Vec, halvings: int = 40) ->
         while not problem.shape_energy(i, u, V).elastic < math.inf and k < halvings:
             u.scale(0.5)
             k += 1
-        if k:
+        if k and problem.level.comm.getRank() == 0:  # the same on every rank: logged once
             log.warning("level %d: deformation %d folds at the start; damped by 2^-%d towards "
                         "the identity", problem.level.level, i, k)
 
