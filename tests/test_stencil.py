@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from petsc4py import PETSc
+from problems import small_problem, smooth_displacement, smooth_scalar
 
 from petscavg.grid.level import create_hierarchy
 from petscavg.grid.stencil import StencilOperator
@@ -76,11 +77,6 @@ def test_length_and_v_system_without_a_length_matrix(dim, level):
     eps) with the assembled L = eps K + M / (4 eps) (to 1e-12), and the v-system built in
     one stencil is mu L plus the mismatch terms of the assembled C1-free construction: with
     gamma = 0 it is mu L itself (to 1e-12)."""
-    import sys
-
-    sys.path.insert(0, "tests")
-    from problems import small_problem, smooth_displacement, smooth_scalar
-
     problem, lev, params = small_problem(dim, level, gamma=0.0, mu=0.7)
     eps = problem.eps
     L = lev.weighted_operator(1.0 / (4.0 * eps), eps)

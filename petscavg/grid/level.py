@@ -143,6 +143,11 @@ class Level:
         """The node box [lo, lo + shape) that holds every corner of the owned cells."""
         return np.array([s for s, _ in self.ranges]), np.array(self.cell_shape) + 1
 
+    def cell_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The first and last node (inclusive) of :meth:`cell_box`."""
+        lo, shape = self.cell_box()
+        return lo, lo + shape - 1
+
     def owned_box(self) -> tuple[np.ndarray, np.ndarray]:
         lo = np.array([s for s, _ in self.ranges])
         return lo, np.array(self.owned_shape)
@@ -237,9 +242,9 @@ class Level:
         box = stencil.reshape(tuple(int(n) for n in shape[::-1]) + (stencil.shape[1],))
         loc, glob = self.da.createLocalVec(), self.da.createGlobalVec()
         sums = np.zeros(glob.getLocalSize())
+        loc.set(0.0)  # outside the box it stays 0; the box is overwritten entry by entry
         for o in range(stencil.shape[1]):
             with loc as arr:
-                arr[:] = 0.0
                 arr.reshape(self.ghost_shape[::-1])[inner] = box[..., o]
             glob.set(0.0)
             self.da.localToGlobal(loc, glob, addv=PETSc.InsertMode.ADD_VALUES)

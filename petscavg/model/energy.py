@@ -463,14 +463,14 @@ class LevelProblem:
         ghosted = [lev.ghosted(u, dof=d) for u in displacements]
         bounds = [self._bounds(ug) for ug in ghosted]
         touched = [i for i, (lo, hi) in enumerate(bounds) if not np.any(hi < lo)]
-        boxes = [bounds[i] for i in touched]  # and the owned cells' box (but with C1)
-        cells = [] if self.c1 else [(lev.cell_box()[0], sum(lev.cell_box()) - 1)]
-        if boxes + cells:
-            lo = np.min([b_[0] for b_ in boxes + cells], axis=0)
-            shape = np.max([b_[1] for b_ in boxes + cells], axis=0) - lo + 1
+        # ... and, except with C1, over the owned cells' box, where the length term goes
+        boxes = [bounds[i] for i in touched] + ([] if self.c1 else [lev.cell_bounds()])
+        if boxes:
+            lo = np.min([first for first, _ in boxes], axis=0)
+            shape = np.max([last for _, last in boxes], axis=0) - lo + 1
             stencil = np.zeros((int(np.prod(shape)), (2 * radius + 1)**d))
             rhs = np.zeros(int(np.prod(shape)))
-            if cells:
+            if not self.c1:
                 lev.add_element_stencil(self.params.mu * self.length_element, lo, shape, stencil)
             for i in touched:
                 ug = ghosted[i]

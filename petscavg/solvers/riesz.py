@@ -171,7 +171,7 @@ def _vcycle(prefix: str, operator: PETSc.Mat, level: Level, levels: int, dof: in
             pc.setMGInterpolation(k + 1, interpolation)
         galerkin_levels(pc, operator if galerkin is None else galerkin)
         set_up(ksp, prefix)
-    if galerkin is not None:  # the finest operator is a StencilOperator: no entries
+    if operator.getType() == PETSc.Mat.Type.PYTHON:  # a StencilOperator: no entries
         kind = pc.getMGSmoother(pc.getMGLevels() - 1).getPC().getType()
         if kind not in ("jacobi", "none"):
             ksp.destroy()
