@@ -95,6 +95,59 @@ def test_pushforward_of_an_affine_deformation(dim, levels, which):
     assert results[1][0] < 0.4 * results[0][0]  # second order: a factor about 4 per level
 
 
+# A separable map that compresses the layer [7/16, 9/16] of every axis 20 times (det 0.05 per
+# axis there) and stretches the rest: piecewise linear with kinks at nodes, so exact in Q1
+LAYER, SLOPE_IN = (7 / 16, 9 / 16), 0.05
+SLOPE_OUT = (1.0 - SLOPE_IN * (LAYER[1] - LAYER[0])) / (1.0 - (LAYER[1] - LAYER[0]))
+
+
+def _layer_map(x: np.ndarray) -> np.ndarray:
+    a, b = LAYER
+    return np.where(x < a, SLOPE_OUT * x, np.where(
+        x < b, SLOPE_OUT * a + SLOPE_IN * (x - a), SLOPE_OUT * a + SLOPE_IN * (b - a)
+        + SLOPE_OUT * (x - b)))
+
+
+def _layer_inverse(y: np.ndarray) -> np.ndarray:
+    a, b = LAYER
+    ya, yb = SLOPE_OUT * a, SLOPE_OUT * a + SLOPE_IN * (b - a)
+    return np.where(y < ya, y / SLOPE_OUT, np.where(y < yb, a + (y - ya) / SLOPE_IN,
+                                                    b + (y - yb) / SLOPE_OUT))
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim, level", [(2, 5), (3, 4)])
+def test_pushforward_of_a_compressed_layer(dim, level):
+    """A map that compresses a layer 20-fold per axis: Newton's first step from a point in the
+    layer lands outside Omega (and outside the rank's box).  The damped, box-bound inversion
+    still finds every preimage: chi o Phi^-1 to the Q1 interpolation error everywhere, no NaN,
+    and on every rank bit for bit what the whole grid's box gives."""
+    from petscavg.kernels.interpolation import pullback_inverse
+    from petscavg.model.pushforward import _affine_fit
+
+    lev = create_hierarchy(PETSc.COMM_WORLD, dim, level, level)[0]
+    x = lev.node_coordinates()
+    u = lev.dav.createGlobalVec()
+    u.setArray((_layer_map(x) - x).ravel())
+    chi = scalar_field(lev, smooth_mask(x))
+    pushed = deformed_mask(lev, u, chi)
+    values = pushed.getArray(readonly=True).copy()
+    want = smooth_mask(_layer_inverse(x))
+    error = global_max(lev, np.abs(values - want))
+    assert error < 6.0 * lev.h**2, error
+    # the same inversion with the whole grid in the box (the fields are functions of x)
+    g = np.arange(lev.n) * lev.h
+    whole = np.stack(np.meshgrid(*([g] * dim), indexing="ij")[::-1], axis=-1).reshape(-1, dim)
+    ubox = np.ascontiguousarray((_layer_map(whole) - whole).T)
+    A_inv, b = _affine_fit(lev, u)
+    reference = pullback_inverse(x, ubox, smooth_mask(whole), np.zeros(dim, np.int64),
+                                 np.full(dim, lev.n, np.int64), dim, lev.h, lev.n, 50, A_inv, b)
+    assert np.array_equal(values, reference)
+    for vec in (u, chi, pushed):
+        vec.destroy()
+    lev.destroy()
+
+
 def _cof(A: np.ndarray) -> np.ndarray:
     return np.linalg.det(A) * np.linalg.inv(A).T
 

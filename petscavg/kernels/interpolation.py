@@ -76,50 +76,84 @@ def _solve_small(F, r, dim, out):
 
 
 @njit(cache=True)
+def _clamp(value, low, high):
+    """value in [low, high]; low for a NaN."""
+    if not value >= low:
+        return low
+    return high if value > high else value
+
+
+@njit(cache=True)
+def _residual(ubox, lo, shape, x, y, dim, h, n, g, r, F):
+    """r = x + u(x) - y and F = I + D u(x); returns max |r| (inf if r is not finite)."""
+    size = 0.0
+    for k in range(dim):
+        uk = _interp_grad(ubox[k], lo, shape, x, dim, h, n, g)
+        r[k] = x[k] + uk - y[k]
+        if not abs(r[k]) <= size:  # also a NaN
+            size = abs(r[k]) if abs(r[k]) < np.inf else np.inf
+        for l in range(dim):
+            F[k, l] = g[l] + (1.0 if k == l else 0.0)
+    return size
+
+
+@njit(cache=True)
 def pullback_inverse(points, ubox, fbox, lo, shape, dim, h, n, iterations, A_inv, b):
     """f(Phi^-1(y)) at points y (m, d), with Phi(x) = x + u(x).
 
     Phi^-1(y) solves x + u(x) = y: Newton's method with the Q1 Jacobian I + D u, started
     at the preimage under the affine map A x + b that fits Phi best (``A_inv`` = A^-1, so
     that a large rotation needs no contraction: the plain fixed point x = y - u(x) diverges
-    where |D u| >= 1, e.g. for any turn beyond 60 degrees).  ubox holds the d displacement
-    components (d, box size), fbox the field f.  Points whose preimage leaves Omega or whose
-    iteration does not converge get 0 (outside every object).
+    where |D u| >= 1, e.g. for any turn beyond 60 degrees).  Each step is halved until the
+    residual falls, and every iterate is kept in the box (where the preimage lies, |x - y| <=
+    max |u|, and where the box's values are: a strongly compressed map sent undamped
+    iterates out of it).  ubox holds the d displacement components (d, box size), fbox the
+    field f.  Points whose preimage leaves Omega or whose iteration does not converge get 0
+    (outside every object).
     """
     m = points.shape[0]
     out = np.zeros(m)
     x = np.empty(dim)
+    trial = np.empty(dim)
     r = np.empty(dim)
     dx = np.empty(dim)
     g = np.empty(dim)
     F = np.empty((dim, dim))
+    low = np.empty(dim)
+    high = np.empty(dim)
+    for k in range(dim):
+        low[k] = max(lo[k] * h, 0.0)
+        high[k] = min((lo[k] + shape[k] - 1) * h, 1.0)
     for j in range(m):
+        y = points[j]
         for k in range(dim):
             acc = 0.0
             for l in range(dim):
-                acc += A_inv[k, l] * (points[j, l] - b[l])
-            x[k] = acc
+                acc += A_inv[k, l] * (y[l] - b[l])
+            x[k] = _clamp(acc, low[k], high[k])
         ok = False
+        size = _residual(ubox, lo, shape, x, y, dim, h, n, g, r, F)
         for _ in range(iterations):
-            size = 0.0
-            for k in range(dim):
-                uk = _interp_grad(ubox[k], lo, shape, x, dim, h, n, g)
-                r[k] = x[k] + uk - points[j, k]
-                size = max(size, abs(r[k]))
-                for l in range(dim):
-                    F[k, l] = g[l] + (1.0 if k == l else 0.0)
             if size < 1e-10:
                 ok = True
                 break
             if not _solve_small(F, r, dim, dx):
                 break
+            t = 1.0
+            accepted = False
+            while t > 1e-6:
+                for k in range(dim):
+                    trial[k] = _clamp(x[k] - t * dx[k], low[k], high[k])
+                trial_size = _residual(ubox, lo, shape, trial, y, dim, h, n, g, r, F)
+                if trial_size < size:
+                    accepted = True
+                    break
+                t *= 0.5
+            if not accepted:
+                break
             for k in range(dim):
-                x[k] -= dx[k]
-        inside = True
-        for k in range(dim):
-            if x[k] < 0.0 or x[k] > 1.0:
-                inside = False
-        if ok and inside:
+                x[k] = trial[k]
+            size = trial_size
+        if ok:
             out[j] = _interp_grad(fbox, lo, shape, x, dim, h, n, g)
     return out
-
