@@ -21,6 +21,11 @@ if TYPE_CHECKING:  # imported where used: the table is read before PETSc starts 
 DEFAULT_SHAPES = "bar:180,bar:118"
 # the finest level of -level 0, by the inputs' dimension
 DEFAULT_LEVEL = {2: 8, 3: 6}
+# the coarsest level of -coarse_level 0, by the inputs' dimension (never above the finest).
+# In 3D a start on 17^3 rather than 33^3: shapes of real size there are a dozen nodes across,
+# too few for the thin edges of the 33^3 phase fields to pull them together from the identity
+# (README, "Choosing the coarsest level")
+DEFAULT_COARSE_LEVEL = {2: 5, 3: 4}
 
 # name, type, default, help.  The table is the documentation (``-help`` prints it).
 OPTIONS = [
@@ -30,7 +35,8 @@ OPTIONS = [
     ("case", str, "", "name of the run (default: the options file's name, or bars2d)"),
     ("level", int, 0, "finest level L: grid of 2^L + 1 nodes per direction (0: 8 in 2D, "
      "6 in 3D)"),
-    ("coarse_level", int, 5, "coarsest level l0 of the multilevel scheme"),
+    ("coarse_level", int, 0, "coarsest level l0 of the multilevel scheme (0: 5 in 2D, 4 in "
+     "3D, or the finest level if that is below)"),
     ("gamma", float, 1e7, "weight of the mismatch F (gamma)"),
     ("mu", float, 1e-2, "weight of the length L of the average (mu > 0)"),
     ("a1", float, 1e10, "weight of the length change term of W"),
@@ -293,21 +299,26 @@ class Parameters:
     def resolve_level(self, dim: int) -> None:
         """-level 0 (the default) becomes the finest level for inputs of dimension dim:
         ``DEFAULT_LEVEL`` (257^2 in 2D; 65^3 in 3D, where 257^3 needs about 90 GB for two
-        shapes on one rank, ``inputs.memory``), and not below -coarse_level."""
+        shapes on one rank, ``inputs.memory``), and not below -coarse_level.  -coarse_level
+        0 (the default) becomes ``DEFAULT_COARSE_LEVEL``, or the finest level if a given
+        -level is below that."""
         if self.level == 0:
             self.level = max(DEFAULT_LEVEL[dim], self.coarse_level)
+        if self.coarse_level == 0:
+            self.coarse_level = min(DEFAULT_COARSE_LEVEL[dim], self.level)
 
     def validate(self) -> None:
         """Raise UserError for values that make no sense."""
-        if self.coarse_level < 2:
-            raise UserError(f"-coarse_level {self.coarse_level}: must be at least 2")
+        if self.coarse_level < 2 and self.coarse_level != 0:
+            raise UserError(f"-coarse_level {self.coarse_level}: must be at least 2 (or 0: "
+                            "by dimension)")
         self.grey_range()
         if self.joint and self.descent == "reduced":
             raise UserError("-joint 1 works with the alternation (-descent lmvm or sd), not "
                             "with -descent reduced")
-        if self.level < 0:
-            raise UserError(f"-level {self.level}: must be positive (or 0: by dimension)")
-        if self.level and self.level < self.coarse_level:
+        if self.level < 0 or self.level == 1:
+            raise UserError(f"-level {self.level}: must be at least 2 (or 0: by dimension)")
+        if self.level and self.coarse_level and self.level < self.coarse_level:
             raise UserError(f"-level {self.level} is below -coarse_level {self.coarse_level}")
         positive = {"gamma": self.gamma, "mu": self.mu, "eps_factor": self.eps_factor,
                     "sigma": self.sigma}

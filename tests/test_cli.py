@@ -40,7 +40,8 @@ def test_partial_names_are_what_the_check_looks_for(tmp_path):
     (["-weights", "1,2,3"], "3 weights for 2 shapes"),
     (["-eps_factor", "0"], "-eps_factor"),
     (["-mu", "-1"], "-mu"),
-    (["-level", "3"], "below -coarse_level"),
+    (["-level", "3", "-coarse_level", "4"], "below -coarse_level"),
+    (["-level", "1"], "-level 1: must be at least 2"),
     (["-level", "five"], "expected an integer"),
     (["-shapes", "bar:abc"], "angle must be a number"),
     (["-shapes", "blob:3"], "no such file"),
@@ -595,7 +596,8 @@ def test_level_14_refused_before_any_work(tmp_path, ranks):
 
 def test_level_by_dimension():
     """-level 0 (the default) is 8 in 2D and 6 in 3D, never below -coarse_level; a given
-    -level stays."""
+    -level stays.  -coarse_level 0 (the default) is 5 in 2D and 4 in 3D, never above the
+    finest level; a given -coarse_level stays."""
     from petscavg.options import Parameters
 
     for dim, coarse, want in ((2, 4, 8), (3, 4, 6), (3, 7, 7)):
@@ -606,6 +608,12 @@ def test_level_by_dimension():
     params = Parameters(level=5, coarse_level=3)
     params.resolve_level(3)
     assert params.level == 5
+    for dim, level, want in ((2, 0, (8, 5)), (3, 0, (6, 4)), (2, 4, (4, 4)), (3, 3, (3, 3)),
+                             (3, 7, (7, 4))):
+        params = Parameters(level=level)
+        params.validate()
+        params.resolve_level(dim)
+        assert (params.level, params.coarse_level) == want
 
 
 def test_h5py_without_mpi_serves_one_rank_and_refuses_more(monkeypatch, tmp_path):

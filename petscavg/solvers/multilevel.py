@@ -110,6 +110,7 @@ class Averager:
         self.shapes = shapes
         self.comm = comm
         self.dim = shapes[0].dim
+        params.resolve_level(self.dim)  # the levels by dimension, where not given
         self.history: list[Alternation] = []
         self.levels_done: list[LevelSummary] = []
         self.result: dict = {}
