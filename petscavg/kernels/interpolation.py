@@ -90,8 +90,8 @@ def _residual(ubox, lo, shape, x, y, dim, h, n, g, r, F):
     for k in range(dim):
         uk = _interp_grad(ubox[k], lo, shape, x, dim, h, n, g)
         r[k] = x[k] + uk - y[k]
-        if not abs(r[k]) <= size:  # also a NaN
-            size = abs(r[k]) if abs(r[k]) < np.inf else np.inf
+        a = abs(r[k])
+        size = max(size, a if a < np.inf else np.inf)  # a NaN counts as infinite
         for l in range(dim):
             F[k, l] = g[l] + (1.0 if k == l else 0.0)
     return size
