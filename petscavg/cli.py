@@ -133,7 +133,8 @@ def performance(mpi, params, n_shapes: int, dim: int) -> dict:
     perf = {
         "peak_memory_mb_per_rank": mpi.allgather(peak_memory_mb()),
         "estimated_memory_mb_per_rank": estimate_mb(params.level, dim, n_shapes, mpi.size,
-                                                    params.h0_for(dim) == "tangent"),
+                                                    params.h0_for(dim) == "tangent",
+                                                    params.descent),
         "kernel_calls_per_rank": mpi.allgather(k.calls),
         "kernel_points_per_rank": mpi.allgather(k.points),
         "kernel_seconds_per_rank": mpi.allgather(k.seconds),
@@ -272,7 +273,8 @@ def check_memory(params, n_shapes: int, dim: int, mpi) -> None:
     if dim == 3 and params.level > 9:
         raise UserError(f"-level {params.level}: 3D grids finer than 513^3 exceed PETSc's "
                         "32-bit indices")
-    per_rank = estimate_mb(params.level, dim, n_shapes, mpi.size, params.h0_for(dim) == "tangent")
+    per_rank = estimate_mb(params.level, dim, n_shapes, mpi.size, params.h0_for(dim) == "tangent",
+                           params.descent)
     node = mpi.Split_type(MPI.COMM_TYPE_SHARED)
     here, first = node.size, node.rank == 0
     node.Free()

@@ -53,10 +53,12 @@ OPTIONS = [
     ("eps_factor", float, 1.0, "phase-field width eps = C h on each level (C)"),
     ("sigma", float, 0.05, "smoothing length sigma of the H1 metric (7.4), in units of Omega"),
     ("descent_steps", int, 2, "deformation descent steps per shape and alternation (K)"),
-    ("descent", str, "lmvm",
-     "lmvm: the paper's alternation (V solve, then TAO LMVM per shape); sd: the alternation "
-     "with the paper's preconditioned steepest descent; reduced: one TAO LMVM over all "
-     "deformations of the reduced energy min_V E (V solved in every evaluation)"),
+    ("descent", str, "lbfgs",
+     "lbfgs: the paper's alternation (V solve, then L-BFGS per shape: a history per shape, "
+     "one TAO and its line search for all); lmvm: the alternation with one TAO LMVM per "
+     "shape (16 vectors more per shape); sd: the alternation with the paper's "
+     "preconditioned steepest descent; reduced: one TAO LMVM over all deformations of the "
+     "reduced energy min_V E (V solved in every evaluation)"),
     ("average_boundary", str, "one", "V on the boundary of Omega: one (V = 1 there, continuous "
      "with its extension by 1 outside) or natural (the paper's natural boundary condition)"),
     ("composition", str, "q1", "V o Phi_i in the mismatch: q1 (the bilinear V, the paper's) or "
@@ -314,7 +316,7 @@ class Parameters:
                             "by dimension)")
         self.grey_range()
         if self.joint and self.descent == "reduced":
-            raise UserError("-joint 1 works with the alternation (-descent lmvm or sd), not "
+            raise UserError("-joint 1 works with the alternation (-descent lbfgs, lmvm or sd), not "
                             "with -descent reduced")
         if self.level < 0 or self.level == 1:
             raise UserError(f"-level {self.level}: must be at least 2 (or 0: by dimension)")
@@ -341,8 +343,8 @@ class Parameters:
         if self.elastic_domain not in ("object", "homogeneous"):
             raise UserError(f"-elastic_domain {self.elastic_domain}: "
                             "expected object or homogeneous")
-        if self.descent not in ("reduced", "lmvm", "sd"):
-            raise UserError(f"-descent {self.descent}: expected reduced, lmvm or sd")
+        if self.descent not in ("reduced", "lmvm", "lbfgs", "sd"):
+            raise UserError(f"-descent {self.descent}: expected reduced, lmvm, lbfgs or sd")
         if self.average_boundary not in ("one", "natural"):
             raise UserError(f"-average_boundary {self.average_boundary}: expected one or natural")
         if self.composition not in ("q1", "c1"):
@@ -352,13 +354,13 @@ class Parameters:
                             "or metric")
         if self.h0 in ("tangent", "trace") and self.descent == "reduced":
             raise UserError(f"-h0 {self.h0} is renewed between the alternations of -descent "
-                            "lmvm or sd; -descent reduced takes elastic, anisotropic or metric")
+                            "lbfgs, lmvm or sd; -descent reduced takes elastic, anisotropic or metric")
         if not (self.det_floor == -1 or 0 <= self.det_floor < 1):
             raise UserError(f"-det_floor {self.det_floor:g}: expected a fraction in [0, 1) "
                             "(or -1: the default of -h0)")
         if self.det_floor > 0 and self.descent == "reduced":
-            raise UserError("-det_floor applies to the descents of each shape (-descent lmvm "
-                            "or sd), not to -descent reduced")
+            raise UserError("-det_floor applies to the descents of each shape (-descent "
+                            "lbfgs, lmvm or sd), not to -descent reduced")
         if self.h0_renew < 0:
             raise UserError(f"-h0_renew {self.h0_renew}: must be at least 1 (or 0: the "
                             "default of the dimension)")

@@ -555,16 +555,19 @@ def test_memory_estimate_reproduces_the_calibration():
                 (3, 6, 1, 1): 953, (3, 6, 1, 3): 1384, (3, 6, 1, 5): 1809,
                 (3, 6, 2, 1): 635, (3, 6, 2, 3): 911, (3, 6, 2, 5): 1089, (3, 6, 4, 3): 598,
                 (3, 5, 1, 5): 465, (3, 7, 2, 5): 6767}
-    for (dim, level, ranks, shapes), mb in measured.items():
-        estimate = estimate_mb(level, dim, shapes, ranks)
+    for (dim, level, ranks, shapes), mb in measured.items():  # all with -descent lmvm
+        estimate = estimate_mb(level, dim, shapes, ranks, descent="lmvm")
         assert mb <= estimate <= 1.25 * mb, (dim, level, ranks, shapes, estimate, mb)
     # three generated cylinders: 1374 MB at 65^3 on 1 rank, 5409 at 129^3 on 2 (with the
     # rows alone)
-    assert 1374 <= estimate_mb(6, 3, 3, 1) <= 1.25 * 1374
-    assert 5409 <= estimate_mb(7, 3, 3, 2) <= 1.25 * 5409
+    assert 1374 <= estimate_mb(6, 3, 3, 1, descent="lmvm") <= 1.25 * 1374
+    assert 5409 <= estimate_mb(7, 3, 3, 2, descent="lmvm") <= 1.25 * 5409
     # the tangent model: two kidneys on 2 ranks, 505 MB at 33^3 and 2301 at 65^3
-    assert 505 <= estimate_mb(5, 3, 2, 2, tangent=True) <= 1.25 * 505
-    assert 2301 <= estimate_mb(6, 3, 2, 2, tangent=True) <= 1.25 * 2301
+    assert 505 <= estimate_mb(5, 3, 2, 2, tangent=True, descent="lmvm") <= 1.25 * 505
+    assert 2301 <= estimate_mb(6, 3, 2, 2, tangent=True, descent="lmvm") <= 1.25 * 2301
+    # the default -descent lbfgs: 5 kidneys on 2 ranks, 909 MB at 65^3, 4997 at 129^3
+    for level, mb in ((6, 909), (7, 4997)):
+        assert mb <= estimate_mb(level, 3, 5, 2) <= 1.25 * mb, (level, estimate_mb(level, 3, 5, 2))
     assert estimate_mb(8, 2, 4, 1) > estimate_mb(8, 2, 2, 1) > estimate_mb(8, 2, 2, 2)
 
 

@@ -196,14 +196,16 @@ def test_tangent_model_converges_the_bars_in_fewer_alternations(tmp_path):
 @pytest.mark.data
 def test_apple_pair_converges_with_the_tangent_model(tmp_path):
     """MPEG-7 apple-1,2 on 33^2 (real shapes; a stalk compressed next to the soft exterior):
-    the default descent converges (measured 42-68 alternations); with the model at the
+    the default descent converges (measured 42-68 alternations with one TAO LMVM per shape,
+    86 in a later session; 224 with -descent lbfgs, which passes LMVM's stopping point at
+    energy 1.7621e7 near the 80th and goes on down to 1.7478e7); with the model at the
     identity it stops at 200 with |g|/max|g| about 4e-2."""
     folder = os.path.join(SHARED_DATA, "2d", "mpeg7_ce_shape1")
     if not os.path.isdir(folder):
         pytest.skip(f"{folder} is absent")
     names = [os.path.join(folder, f"apple-{k}.gif") for k in (1, 2)]
     result = run_cli([*names, "-level", "5", "-coarse_level", "5", "-figures", "0",
-                      "-max_it", "150", "-outdir", str(tmp_path)], timeout=300)
+                      "-max_it", "300", "-outdir", str(tmp_path)], timeout=300)
     assert result.returncode == 0, result.stderr
     lv = _level(tmp_path)
     assert lv["reason"] == "CONVERGED_GRADIENT", lv

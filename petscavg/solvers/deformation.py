@@ -29,8 +29,11 @@ Each elastic H_i is one assembled scalar operator per shape, applied component b
 and inverted by one PCMG V-cycle (``RieszMap``); the tangent one is a coupled dof-d operator
 (``TangentModel``).  The descent:
 
-* ``-descent lmvm`` (default): TAO LMVM with H_i as initial Hessian (its inverse is applied
-  through a PCPYTHON);
+* ``-descent lbfgs`` (default): L-BFGS with H_i as initial Hessian, a history per shape
+  and one TAO of the python type for all shapes, its line search PETSc's
+  (``solvers/lbfgs.py``): LMVM's steps within a descent, 16 vectors fewer per shape;
+* ``-descent lmvm``: one TAO LMVM per shape with H_i as initial Hessian (its inverse is
+  applied through a PCPYTHON);
 * ``-descent sd``: the paper's preconditioned steepest descent (7.3), u -= tau H_i^-1 dE,
   with its Armijo step control (halve tau on failure, double it while the condition holds);
   with ``-h0 metric`` it is exactly the paper's scheme.
@@ -63,10 +66,11 @@ from petsc4py import PETSc
 
 from .. import compat
 from ..model.energy import LevelProblem
-from ..errors import ConvergenceError
+from ..errors import ConvergenceError, UserError
 from ..profiling import event
 from .checks import set_up
 from .defaults import solver_defaults
+from .lbfgs import History, QuasiNewton
 from .riesz import SAFE_DAMPING, CoupledModel, RieszMap, RieszPC, TangentModel
 
 
@@ -110,6 +114,17 @@ def _mark_read(prefix: str, passed: dict) -> None:
 # way) 3697 evaluations to energy 4.67528e6 against 4436 to 4.69289e6, three cylinders at
 # 33^3 converged in 92 alternations (929 evaluations) against 108 (1051).
 HISTORY_3D = 3
+
+
+def history_size(prefix: str, default: int) -> int:
+    """The quasi-Newton history's size, ``-<prefix>tao_lmvm_mat_lmvm_hist_size`` (read, so
+    marked used) or ``default``; UserError unless a whole number >= 0.  Not collective."""
+    name = prefix + "tao_lmvm_mat_lmvm_hist_size"
+    text = PETSc.Options().getString(name, str(default)).strip()
+    if not (text.isdigit() or (text.startswith("+") and text[1:].isdigit())):
+        raise UserError(f"-{name} {text}: the quasi-Newton history holds a whole number "
+                        "(0 or more) of pairs")
+    return int(text)
 
 
 def configure_lmvm(tao: PETSc.TAO, prefix: str, h0: PETSc.Mat, inverse,
@@ -171,11 +186,11 @@ def initial_hessian(problem: LevelProblem, i: int, sigma: float, kind: str, scal
 
 
 class DeformationSolver:
-    """TAO descent for the deformations of one level, one TAO per shape, so that each shape
-    keeps its own quasi-Newton history from one alternation to the next
-    (``-phi_tao_lmvm_recycle``, default true; the step scale tau_i is then frozen after the
-    first descent, so that the history stays consistent with the scaled objective).
-    Collective.
+    """TAO descent for the deformations of one level; each shape keeps its own quasi-Newton
+    history from one alternation to the next (``-phi_tao_lmvm_recycle``, default true; the
+    step scale tau_i is then frozen after the first descent, so that the history stays
+    consistent with the scaled objective): ``method`` lbfgs, one TAO for all shapes and a
+    ``lbfgs.History`` each; lmvm, one TAO LMVM per shape; sd, no TAO.  Collective.
     """
 
     prefix = "phi_"
@@ -216,7 +231,15 @@ class DeformationSolver:
         if h0 != "metric":
             self.h0 = [initial_hessian(problem, i, riesz.sigma, h0, h0_scale)
                        for i in range(problem.n_shapes)]
-        if method != "sd":
+        self.quasi: QuasiNewton | None = None
+        self.histories: list = []
+        if method == "lbfgs":  # one TAO for all shapes, a history each (solvers/lbfgs.py)
+            size = history_size(self.prefix, HISTORY_3D if lev.dim == 3 else 5)
+            self.histories = [History(size) for _ in range(problem.n_shapes)]
+            self.quasi = QuasiNewton(self.gradient, self._objective_gradient)
+            self.taos = [self._new_python_tao()]
+        elif method != "sd":
+            history_size(self.prefix, 0)  # a bad value: one line, before PETSc reads it
             self.taos = [self._new_tao(i) for i in range(problem.n_shapes)]
 
     def _new_tao(self, i: int) -> PETSc.TAO:
@@ -233,12 +256,30 @@ class DeformationSolver:
                        history=HISTORY_3D if self.problem.level.dim == 3 else None)
         return tao
 
+    def _new_python_tao(self) -> PETSc.TAO:
+        """The one TAO of ``-descent lbfgs``: PETSc's loop and line search, the direction
+        from :class:`QuasiNewton`.  Collective."""
+        tao = PETSc.TAO().create(comm=self.problem.level.comm)
+        tao.setOptionsPrefix(self.prefix)
+        tao.setType("python")
+        tao.setPythonContext(self.quasi)
+        tao.setObjectiveGradient(self.quasi.objective_gradient, self.gradient)
+        tao.setTolerances(gatol=0.0, grtol=0.0, gttol=0.0)
+        tao.setMonitor(self._monitor)
+        tao.setSolution(self._x)
+        with solver_defaults(self.prefix, {"tao_ls_type": "armijo"}):
+            tao.setFromOptions()
+            set_up(tao, self.prefix)
+        return tao
+
     def restart_histories(self) -> None:
         """Forget the quasi-Newton histories: every shape's TAO made afresh, as a descent
         set up from :meth:`state` is.  What remains of the descent is its :meth:`state`
         (the step scales), so that a level continued from a checkpoint goes on exactly as
         one that was never interrupted.  Collective."""
-        for i, tao in enumerate(self.taos):
+        for history in self.histories:
+            history.destroy()
+        for i, tao in enumerate(self.taos if self.quasi is None else []):
             tao.destroy()
             self.taos[i] = self._new_tao(i)
         self._stale = [True] * self.problem.n_shapes
@@ -267,7 +308,7 @@ class DeformationSolver:
 
     def _monitor(self, tao) -> None:
         its = tao.getIterationNumber()
-        if its == 1:
+        if its == 1 and self._first_step is None:
             self._first_step = compat.tao_step_length(tao)
 
     def _initial_tau(self, i: int, u: PETSc.Vec, V: PETSc.Vec) -> float:
@@ -320,20 +361,29 @@ class DeformationSolver:
         before = self.evaluations
         self.first_value = None
         self._first_step = None
-        tao = self.taos[i]
-        tao.setSolution(u)
+        tao = self.taos[0 if self.quasi is not None else i]
         try:
-            tao.solve(u)
+            if self.quasi is not None:
+                if not self.recycle:
+                    self.histories[i].clear()
+                its, reason = self.quasi.descend(tao, u, self.histories[i], self.h0[i].apply,
+                                               self.steps)
+            else:
+                tao.setSolution(u)
+                tao.solve(u)
+                its, reason = tao.getIterationNumber(), tao.getConvergedReason()
         except PETSc.Error as exc:  # inf or NaN TAO could not back off from
             raise ConvergenceError(f"deformation {i} (-phi_): TAO stopped with PETSc error "
                                    f"{exc.ierr} after {tao.getIterationNumber()} "
                                    "iterations") from None
-        reason = tao.getConvergedReason()
-        its = tao.getIterationNumber()
         step = compat.tao_step_length(tao)
         name = _TAO_REASONS.get(reason, str(reason))
         if reason == compat.TAO_REASON.DIVERGED_NAN:
             raise ConvergenceError(f"deformation {i} (-phi_): TAO {name} after {its} iterations")
+        if self.quasi is not None and reason == compat.TAO_REASON.DIVERGED_LS_FAILURE:
+            step = 0.0  # as LMVM reports it (the TAO's is its failed search's last trial)
+            if its == 0:
+                self._first_step = 0.0
         # the paper's rule on the first step of the descent: double tau when TAO took the
         # full first step, else keep the step it accepted
         first = self._first_step if self._first_step is not None else step
@@ -393,6 +443,10 @@ class DeformationSolver:
     def destroy(self) -> None:
         for tao in self.taos:
             tao.destroy()
+        for history in self.histories:
+            history.destroy()
+        if self.quasi is not None:
+            self.quasi.destroy()
         for h0 in self.h0:
             if h0 is not self.riesz:
                 h0.destroy()
