@@ -342,7 +342,7 @@ class DeformationSolver:
         self.current, self.V = i, V
         if self.renew_every and (self._stale[i] or self.descents[i] % self.renew_every == 0):
             event("h0-renew").begin()
-            self.h0[i].update(self._renewed_model(i, u, V))
+            self.h0[i].update(self._renewed_model(i, u, V), consume=True)
             event("h0-renew").end()
             self._stale[i] = False
         if not math.isfinite(self.tau[i]):

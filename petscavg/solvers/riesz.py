@@ -14,6 +14,7 @@ Chebyshev can.
 
 from __future__ import annotations
 
+import numpy as np
 from petsc4py import PETSc
 
 from ..errors import UserError
@@ -77,11 +78,15 @@ class RieszMap:
                 operation(self._in, self._out)
                 out[:, k] = self._out.getArray(readonly=True)
 
-    def _weights(self, model: tuple) -> tuple:
+    def _weights(self, model: tuple, consume: bool = False) -> tuple:
         """(mass, stiffness) weights of scale R + M[m] + K[s]: the metric plus a model (m, s)
-        of the energy's Hessian."""
+        of the energy's Hessian; ``consume``: in the model's arrays (at 129^3 each is 64 MB
+        per rank, whose copies would add to the peak of a renewal)."""
         m, s = model
-        return self.scale + m, self.scale * 0.5 * self.sigma**2 + s
+        shift = self.scale * 0.5 * self.sigma**2
+        if consume and isinstance(m, np.ndarray) and isinstance(s, np.ndarray):
+            return np.add(m, self.scale, out=m), np.add(s, shift, out=s)
+        return self.scale + m, shift + s
 
     def _assemble(self, weights: tuple) -> PETSc.Mat:
         """M[m] + K[s] into the operator's rows and the level's scratch matrix (returned, for
@@ -94,10 +99,14 @@ class RieszMap:
         scratch.assemble()
         return scratch
 
-    def update(self, model: tuple) -> None:
+    def update(self, model: tuple, consume: bool = False) -> None:
         """scale R + M[m] + K[s] with a new model (m, s), and the V-cycle's coarse levels
-        from it (set up again on the next solve).  Collective."""
-        scratch = self._assemble(self._weights(model))
+        from it (set up again on the next solve); ``consume``: the model's arrays are
+        overwritten and let go of before the Galerkin products.  Collective."""
+        weights = self._weights(model, consume)
+        del model
+        scratch = self._assemble(weights)
+        del weights
         self.ksp.setOperators(self.scalar)
         galerkin_levels(self.ksp.getPC(), scratch, update=True)
 
@@ -269,10 +278,11 @@ class TangentModel(CoupledModel):
         self.ksp = _vcycle(self.prefix, self.matrix, level, level.level - coarsest + 1,
                            dof=level.dim, smoother="pbjacobi", damping=SAFE_DAMPING)
 
-    def update(self, parts) -> None:
+    def update(self, parts, consume: bool = False) -> None:
         """The metric plus the coupled stencil of the model, given as (lo, shape, stencil)
         parts over node boxes (``LevelProblem.tangent_stencil``); the V-cycle is set up
-        again on the next solve.  Collective."""
+        again on the next solve (``consume``: RieszMap's, the parts are made as they are
+        used anyway).  Collective."""
         self.matrix.zeroEntries()
         self.level.add_weighted(self.matrix, *self._weights, dof=self.level.dim)
         for lo, shape, stencil in parts:
