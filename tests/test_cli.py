@@ -565,8 +565,8 @@ def test_memory_estimate_reproduces_the_calibration():
     # the tangent model: two kidneys on 2 ranks, 505 MB at 33^3 and 2301 at 65^3
     assert 505 <= estimate_mb(5, 3, 2, 2, tangent=True, descent="lmvm") <= 1.25 * 505
     assert 2301 <= estimate_mb(6, 3, 2, 2, tangent=True, descent="lmvm") <= 1.25 * 2301
-    # the default -descent lbfgs: 5 kidneys on 2 ranks, 856 MB at 65^3, 4864 at 129^3
-    for level, mb in ((6, 856), (7, 4864)):
+    # the default -descent lbfgs: 5 kidneys on 2 ranks, 821 MB at 65^3, 4503 at 129^3
+    for level, mb in ((6, 821), (7, 4503)):
         assert mb <= estimate_mb(level, 3, 5, 2) <= 1.25 * mb, (level, estimate_mb(level, 3, 5, 2))
     assert estimate_mb(8, 2, 4, 1) > estimate_mb(8, 2, 2, 1) > estimate_mb(8, 2, 2, 2)
 

@@ -16,6 +16,7 @@ from problems import identity_start, small_problem
 
 from petscavg import compat
 from petscavg.solvers.deformation import DeformationSolver
+from petscavg.solvers import lbfgs
 from petscavg.solvers.lbfgs import History, QuasiNewton
 from petscavg.solvers.riesz import RieszMap
 
@@ -26,11 +27,12 @@ def _vec(values) -> PETSc.Vec:
     return vec
 
 
-def test_two_loop_is_the_bfgs_inverse_hessian():
+@pytest.mark.parametrize("single", [False, True])
+def test_two_loop_is_the_bfgs_inverse_hessian(single):
     """d = H g by the two-loop recursion equals the dense BFGS update H_{k+1} = (I - rho s
     y^T) H_k (I - rho y s^T) + rho s s^T from H_0 = the initial Hessian's inverse (a
     diagonal here), pair after pair, oldest first; with a full history only the newest pairs
-    count."""
+    count.  In single precision the pairs are the rounded ones and H is exactly theirs."""
     rng = np.random.default_rng(3)
     n, size = 7, 3
     scale = rng.uniform(0.5, 2.0, n)  # H0^-1 = diag(1/scale)
@@ -38,19 +40,30 @@ def test_two_loop_is_the_bfgs_inverse_hessian():
     def h0(dual, primal):
         primal.setArray(dual.getArray() / scale)
 
-    history = History(size)
+    history = History(size, single=single)
     pairs = []
     for _ in range(size + 2):
         s = rng.standard_normal(n)
         y = scale * s + 0.3 * rng.standard_normal(n)  # curvature s^T y > 0
         assert s @ y > 0
-        history.push(_vec(s), _vec(y), float(s @ y))
+        history.push(_vec(s), _vec(y))
+        if single:
+            s, y = s.astype(np.float32).astype(float), y.astype(np.float32).astype(float)
         pairs.append((s, y))
     assert len(history) == size
     kept = pairs[-size:]
     for (s, y), (vs, vy, sy) in zip(kept, history.pairs):
-        assert np.array_equal(vs.getArray(), s) and np.array_equal(vy.getArray(), y)
-        assert sy == s @ y
+        if single:
+            vs, vy = vs.astype(float), vy.astype(float)
+        else:
+            vs, vy = vs.getArray(), vy.getArray()
+        assert np.array_equal(vs, s) and np.array_equal(vy, y)
+        assert sy == pytest.approx(s @ y, rel=1e-14)
+    # a pair of negative curvature is not kept
+    history.push(_vec(np.ones(n)), _vec(-np.ones(n)))
+    assert len(history) == size and np.array_equal(np.asarray(history.pairs[-1][0], float)
+                                                   if single else history.pairs[-1][0].getArray(),
+                                                   kept[-1][0])
     H = np.diag(1.0 / scale)
     for s, y in kept:
         rho = 1.0 / (s @ y)
@@ -62,14 +75,21 @@ def test_two_loop_is_the_bfgs_inverse_hessian():
     d = _vec(np.zeros(n))
     quasi._direction(_vec(g), d)
     assert np.allclose(d.getArray(), H @ g, rtol=1e-12, atol=1e-12 * np.abs(H @ g).max())
-    # a history cleared keeps its vectors for the next pairs: no new ones made
-    handles = {v.handle for pair in history.pairs for v in pair[:2]}
-    history.clear()
-    assert len(history) == 0
-    history.push(_vec(pairs[0][0]), _vec(pairs[0][1]), 1.0)
-    assert {v.handle for v in history.pairs[0][:2]} <= handles
+    if not single:  # a history cleared keeps its vectors for the next pairs: no new ones
+        handles = {v.handle for pair in history.pairs for v in pair[:2]}
+        history.clear()
+        assert len(history) == 0
+        history.push(_vec(pairs[0][0]), _vec(pairs[0][1]))
+        assert {v.handle for v in history.pairs[0][:2]} <= handles
     history.destroy()
     quasi.destroy()
+
+
+@pytest.fixture
+def double_histories(monkeypatch):
+    """The histories in double precision in 3D too: LMVM's arithmetic, for the bitwise
+    comparisons."""
+    monkeypatch.setattr(lbfgs, "SINGLE_PRECISION", {2: False, 3: False})
 
 
 def _descents(dim: int, method: str, count: int, steps: int, options: dict) -> np.ndarray:
@@ -101,7 +121,7 @@ def _descents(dim: int, method: str, count: int, steps: int, options: dict) -> n
 
 @pytest.mark.mpi
 @pytest.mark.parametrize("dim", [2, 3])
-def test_without_a_history_the_steps_are_lmvms(dim):
+def test_without_a_history_the_steps_are_lmvms(dim, double_histories):
     """With no history (-phi_tao_lmvm_mat_lmvm_hist_size 0) both descents are H^-1-
     preconditioned steepest descent with the same Armijo line search: three descents of
     three steps give the same deformation bit for bit."""
@@ -113,13 +133,27 @@ def test_without_a_history_the_steps_are_lmvms(dim):
 
 @pytest.mark.mpi
 @pytest.mark.parametrize("dim", [2, 3])
-def test_within_one_solve_the_steps_are_lmvms(dim):
+def test_within_one_solve_the_steps_are_lmvms(dim, double_histories):
     """With a history, one descent of 8 steps from the identity (pairs made and used within
     the solve, one of them rejected by the curvature test in 2D) gives LMVM's deformation
     bit for bit."""
     ours = _descents(dim, "lbfgs", 1, 8, {})
     lmvm = _descents(dim, "lmvm", 1, 8, {})
     assert np.array_equal(ours, lmvm)
+
+
+@pytest.mark.mpi
+def test_single_precision_histories_take_nearly_the_same_steps():
+    """3D's default histories in single precision: the same 8-step descent as in double
+    precision to a millionth of the displacement (the pairs rounded, H exactly theirs)."""
+    single = _descents(3, "lbfgs", 1, 8, {})
+    lbfgs.SINGLE_PRECISION, saved = {2: False, 3: False}, lbfgs.SINGLE_PRECISION
+    try:
+        double = _descents(3, "lbfgs", 1, 8, {})
+    finally:
+        lbfgs.SINGLE_PRECISION = saved
+    assert not np.array_equal(single, double)
+    assert np.abs(single - double).max() <= 1e-6 * np.abs(double).max()
 
 
 def test_a_failed_line_search_restores_the_iterate_and_clears_the_history():

@@ -70,15 +70,18 @@ BASE_MB = 250.0
 # bytes per node of the finest level: a_d, b_d (distributed), r_d (on every rank), per d,
 # with the default descent (-descent lbfgs): b_d is the fit's (made with one TAO LMVM per
 # shape, 720 and 800) less what the shared TAO saves (solvers/lbfgs.py): in 2D its 10
-# vectors of 2 components, in 3D rounded down to 510 so that the estimate of 5 kidneys at
-# 129^3 on 2 ranks (4864 MiB measured, LMVM_PER_NODE) lies within a quarter above it (6034)
-PER_NODE = {2: (1800.0, 560.0, 650.0), 3: (2100.0, 510.0, 100.0)}
+# vectors of 2 components, in 3D (with the histories in single precision) rounded down to
+# 430 so that the estimate of 5 kidneys at 129^3 on 2 ranks (4503 MiB measured,
+# LMVM_PER_NODE) lies within a quarter above it (5624)
+PER_NODE = {2: (1800.0, 560.0, 650.0), 3: (2100.0, 430.0, 100.0)}
 # what one TAO LMVM per shape (-descent lmvm) adds per node and shape: 3D measured on 5
 # KiTS19 kidneys, 2 ranks, one level, -max_it 3 (6 with 65^3), peak MiB of the largest rank
 # (the run's own), lmvm against lbfgs: 1045 against 883 at 65^3, 6407 against 4874 at 129^3,
 # i.e. 244 and 300 bytes per node and shape (with a renewal's weights in place, riesz.py,
-# lbfgs took 856 and 4864); 2D: the 10 vectors of 2 components
-LMVM_PER_NODE = {2: 160.0, 3: 300.0}
+# lbfgs took 856 and 4864, and 821 and 4503 with its histories in single precision, the
+# default: 372 bytes per node and shape against lmvm at 129^3); 2D: the 10 vectors of 2
+# components
+LMVM_PER_NODE = {2: 160.0, 3: 380.0}
 # t_d: bytes per node and shape of the tangent model (3D: 2 KiTS19 kidneys on 2 ranks,
 # -max_it 3 on one level, peak MiB of the largest rank with -h0 tangent against elastic:
 # 505 against 328 at 33^3, 2301 against 811 at 65^3, i.e. 5.2 and 5.7 kB per node and shape)

@@ -70,6 +70,7 @@ from ..errors import ConvergenceError, UserError
 from ..profiling import event
 from .checks import set_up
 from .defaults import solver_defaults
+from . import lbfgs
 from .lbfgs import History, QuasiNewton
 from .riesz import SAFE_DAMPING, CoupledModel, RieszMap, RieszPC, TangentModel
 
@@ -235,7 +236,8 @@ class DeformationSolver:
         self.histories: list = []
         if method == "lbfgs":  # one TAO for all shapes, a history each (solvers/lbfgs.py)
             size = history_size(self.prefix, HISTORY_3D if lev.dim == 3 else 5)
-            self.histories = [History(size) for _ in range(problem.n_shapes)]
+            self.histories = [History(size, lbfgs.SINGLE_PRECISION[lev.dim])
+                              for _ in range(problem.n_shapes)]
             self.quasi = QuasiNewton(self.gradient, self._objective_gradient)
             self.taos = [self._new_python_tao()]
         elif method != "sd":

@@ -9,7 +9,9 @@ from one alternation to the next.  Here one TAO of the python type (``TAOPYTHON`
 every shape in turn: PETSc's loop and line search (``-phi_tao_ls_type``, Armijo by default,
 which backs off from folds), with the direction computed by :class:`QuasiNewton`'s
 ``step``, from the history of the shape being descended.  Per shape that is 2 m vectors
-(m = ``-phi_tao_lmvm_mat_lmvm_hist_size``, filled as the pairs come); shared, the TAO's
+(m = ``-phi_tao_lmvm_mat_lmvm_hist_size``, filled as the pairs come), in single precision in
+3D (``SINGLE_PRECISION``: half their memory; the pairs rounded, the inverse Hessian exactly
+BFGS's of the rounded pairs, the energy and gradient of every step exact); shared, the TAO's
 step direction and line-search trial and the last iterate, gradient and work vector here.
 
 The direction is LMVM's: the two-loop recursion of BFGS with the initial Hessian H_i (the
@@ -23,8 +25,8 @@ TAO solve from the restored iterate (one evaluation more, to recompute the gradi
 And PETSc 3.18's LMVM takes that retry's direction from a stale vector (``MatSolve`` into
 the gradient, not the direction) and the non-descent fallback without J0 (the dual vector
 itself); here both are H_i^-1 g.  On the common path (every line search succeeds, every
-direction descends) the steps within one solve are LMVM's, bit for bit (the same vector
-operations in the same order).  Between solves they differ: LMVM makes the pair of a
+direction descends) the steps within one solve are LMVM's, bit for bit, with histories
+in double precision (the same vector operations in the same order).  Between solves they differ: LMVM makes the pair of a
 solve's last step at the start of the next one, with the gradient of the new V (the
 v-step in between changed the objective); here it is made at the end of the step, with the
 gradient the line search computed, so that every pair is of one objective.
@@ -47,14 +49,23 @@ from .. import compat
 
 # s^T y > EPS s^T s keeps a pair (MatUpdate_LMVMBFGS; s^T y > 0 where s^T s < EPS)
 EPS = float(np.finfo(float).eps) ** (2.0 / 3.0)
+# the histories in single precision, by dimension (History): 3D, where the pairs of 5 shapes
+# at 129^3 take 770 MB per rank on 2 ranks in double precision
+SINGLE_PRECISION = {2: False, 3: True}
 
 
 class History:
     """One shape's quasi-Newton pairs (s, y, s^T y), the oldest first; at most ``size``.
-    Vectors are made as pairs come and reused once the history is full or cleared."""
 
-    def __init__(self, size: int):
+    ``single``: the pairs kept in single precision (numpy arrays of the rank's part), half
+    the memory; s^T y is then that of the rounded pair, so each pair kept is an exact BFGS
+    update of the inverse Hessian (positive definite while s^T y > 0) and the direction
+    only the preconditioner of a step whose energy and gradient stay exact.  Otherwise
+    PETSc vectors, made as pairs come and reused once the history is full or cleared."""
+
+    def __init__(self, size: int, single: bool = False):
         self.size = size
+        self.single = single
         self.pairs: list = []
         self._spare: list = []
 
@@ -62,12 +73,29 @@ class History:
         return len(self.pairs)
 
     def clear(self) -> None:
-        self._spare.extend(pair[:2] for pair in self.pairs)
+        if not self.single:
+            self._spare.extend(pair[:2] for pair in self.pairs)
         self.pairs = []
 
-    def push(self, s: PETSc.Vec, y: PETSc.Vec, sy: float) -> None:
-        """Keep a copy of the pair, dropping the oldest when full."""
+    def push(self, s: PETSc.Vec, y: PETSc.Vec) -> None:
+        """Keep a copy of the pair if it passes the curvature test (s^T y > EPS s^T s, or
+        > 0 where s^T s < EPS), dropping the oldest when full."""
         if self.size <= 0:
+            return
+        if self.single:
+            s32 = s.getArray(readonly=True).astype(np.float32)
+            y32 = y.getArray(readonly=True).astype(np.float32)
+            s64 = s32.astype(float)  # the rounded pair's products, in double precision
+            local = np.array([np.dot(s64, y32.astype(float)), np.dot(s64, s64)])
+            sy, ss = (float(x) for x in s.getComm().tompi4py().allreduce(local))
+        else:
+            sy, ss = s.dot(y), s.dot(s)
+        if not sy > (EPS * ss if ss >= EPS else 0.0):
+            return
+        if self.single:
+            if len(self.pairs) == self.size:
+                self.pairs.pop(0)
+            self.pairs.append((s32, y32, sy))
             return
         if len(self.pairs) == self.size:
             slot = self.pairs.pop(0)[:2]
@@ -78,6 +106,23 @@ class History:
         s.copy(slot[0])
         y.copy(slot[1])
         self.pairs.append((slot[0], slot[1], sy))
+
+    def dot(self, k: int, which: int, vec: PETSc.Vec) -> float:
+        """s_k^T vec (which 0) or y_k^T vec (which 1).  Collective."""
+        item = self.pairs[k][which]
+        if not self.single:
+            return item.dot(vec)
+        local = float(np.dot(vec.getArray(readonly=True), item.astype(float)))
+        return vec.getComm().tompi4py().allreduce(local)
+
+    def axpy(self, k: int, which: int, alpha: float, vec: PETSc.Vec) -> None:
+        """vec += alpha s_k (which 0) or alpha y_k (which 1).  Not collective."""
+        item = self.pairs[k][which]
+        if not self.single:
+            vec.axpy(alpha, item)
+            return
+        with vec as arr:
+            arr += alpha * item.astype(float)
 
     def destroy(self) -> None:
         self.clear()
@@ -142,23 +187,20 @@ class QuasiNewton:
         s.aypx(-1.0, tao.getSolution())
         y.aypx(-1.0, self.gradient)
         self.stepped = False
-        sy, ss = s.dot(y), s.dot(s)
-        if sy > (EPS * ss if ss >= EPS else 0.0):
-            self.history.push(s, y, sy)
+        self.history.push(s, y)
 
     def _direction(self, g: PETSc.Vec, d: PETSc.Vec) -> None:
         """d = H g by the two-loop recursion (MatSolve_LMVMBFGS), J0^-1 = the shape's h0."""
-        pairs = self.history.pairs
+        history = self.history
         g.copy(d)
-        alpha = [0.0] * len(pairs)
-        for k in reversed(range(len(pairs))):
-            s, y, sy = pairs[k]
-            alpha[k] = s.dot(d) / sy
-            d.axpy(-alpha[k], y)
+        alpha = [0.0] * len(history)
+        for k in reversed(range(len(history))):
+            alpha[k] = history.dot(k, 0, d) / history.pairs[k][2]
+            history.axpy(k, 1, -alpha[k], d)
         self.h0(d, self.work)
-        for k, (s, y, sy) in enumerate(pairs):
-            beta = y.dot(self.work) / sy
-            self.work.axpy(alpha[k] - beta, s)
+        for k in range(len(history)):
+            beta = history.dot(k, 1, self.work) / history.pairs[k][2]
+            history.axpy(k, 0, alpha[k] - beta, self.work)
         self.work.copy(d)
 
     def descend(self, tao: PETSc.TAO, u: PETSc.Vec, history: History, h0, steps: int) -> tuple:
