@@ -194,13 +194,13 @@ def test_a_failed_line_search_restores_the_iterate_and_clears_the_history():
         del opts["tao_ls_type"]
     tao.setUp()
     history = History(3)
-    taken, reason = quasi.descend(tao, u, history, h0, 2)  # two steps: one pair
+    taken, reason, _ = quasi.descend(tao, u, history, h0, 2)  # two steps: one pair
     assert taken == 2 and len(history) >= 1
     start = u.getArray().copy()
     state["poisoned"] = True
     quasi.x_old.setArray(start)  # the start of the next solve counts as the last iterate
     calls = state["calls"]
-    taken, reason = quasi.descend(tao, u, history, h0, 5)
+    taken, reason, _ = quasi.descend(tao, u, history, h0, 5)
     assert reason == compat.TAO_REASON.DIVERGED_LS_FAILURE
     assert taken == 0
     assert np.array_equal(u.getArray(), start)
@@ -210,12 +210,12 @@ def test_a_failed_line_search_restores_the_iterate_and_clears_the_history():
     assert state["calls"] - calls > 2 * 2
     # a failure on the last step allowed (which PETSc 3.18 reports as DIVERGED_MAXITS)
     state["poisoned"] = False
-    taken, reason = quasi.descend(tao, u, history, h0, 2)
+    taken, reason, _ = quasi.descend(tao, u, history, h0, 2)
     assert taken == 2 and len(history) >= 1
     start = u.getArray().copy()
     state["poisoned"] = True
     quasi.x_old.setArray(start)
-    taken, reason = quasi.descend(tao, u, history, h0, 1)
+    taken, reason, _ = quasi.descend(tao, u, history, h0, 1)
     assert reason == compat.TAO_REASON.DIVERGED_LS_FAILURE and taken == 0
     assert np.array_equal(u.getArray(), start)
     tao.destroy()

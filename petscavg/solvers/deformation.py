@@ -71,7 +71,6 @@ from ..profiling import event
 from .checks import set_up
 from .defaults import solver_defaults
 from . import lbfgs
-from .lbfgs import History, QuasiNewton
 from .riesz import SAFE_DAMPING, CoupledModel, RieszMap, RieszPC, TangentModel
 
 
@@ -232,13 +231,13 @@ class DeformationSolver:
         if h0 != "metric":
             self.h0 = [initial_hessian(problem, i, riesz.sigma, h0, h0_scale)
                        for i in range(problem.n_shapes)]
-        self.quasi: QuasiNewton | None = None
+        self.quasi: lbfgs.QuasiNewton | None = None
         self.histories: list = []
         if method == "lbfgs":  # one TAO for all shapes, a history each (solvers/lbfgs.py)
             size = history_size(self.prefix, HISTORY_3D if lev.dim == 3 else 5)
-            self.histories = [History(size, lbfgs.SINGLE_PRECISION[lev.dim])
+            self.histories = [lbfgs.History(size, lbfgs.SINGLE_PRECISION[lev.dim])
                               for _ in range(problem.n_shapes)]
-            self.quasi = QuasiNewton(self.gradient, self._objective_gradient)
+            self.quasi = lbfgs.QuasiNewton(self.gradient, self._objective_gradient)
             self.taos = [self._new_python_tao()]
         elif method != "sd":
             history_size(self.prefix, 0)  # a bad value: one line, before PETSc reads it
@@ -281,9 +280,10 @@ class DeformationSolver:
         one that was never interrupted.  Collective."""
         for history in self.histories:
             history.destroy()
-        for i, tao in enumerate(self.taos if self.quasi is None else []):
-            tao.destroy()
-            self.taos[i] = self._new_tao(i)
+        if self.quasi is None:
+            for i, tao in enumerate(self.taos):
+                tao.destroy()
+                self.taos[i] = self._new_tao(i)
         self._stale = [True] * self.problem.n_shapes
 
     def state(self) -> dict:
@@ -368,24 +368,22 @@ class DeformationSolver:
             if self.quasi is not None:
                 if not self.recycle:
                     self.histories[i].clear()
-                its, reason = self.quasi.descend(tao, u, self.histories[i], self.h0[i].apply,
-                                               self.steps)
+                its, reason, step = self.quasi.descend(tao, u, self.histories[i],
+                                                       self.h0[i].apply, self.steps)
+                if its == 0:  # no step taken: the monitor's first step was a failed one
+                    self._first_step = step
             else:
                 tao.setSolution(u)
                 tao.solve(u)
                 its, reason = tao.getIterationNumber(), tao.getConvergedReason()
+                step = compat.tao_step_length(tao)
         except PETSc.Error as exc:  # inf or NaN TAO could not back off from
             raise ConvergenceError(f"deformation {i} (-phi_): TAO stopped with PETSc error "
                                    f"{exc.ierr} after {tao.getIterationNumber()} "
                                    "iterations") from None
-        step = compat.tao_step_length(tao)
         name = _TAO_REASONS.get(reason, str(reason))
         if reason == compat.TAO_REASON.DIVERGED_NAN:
             raise ConvergenceError(f"deformation {i} (-phi_): TAO {name} after {its} iterations")
-        if self.quasi is not None and reason == compat.TAO_REASON.DIVERGED_LS_FAILURE:
-            step = 0.0  # as LMVM reports it (the TAO's is its failed search's last trial)
-            if its == 0:
-                self._first_step = 0.0
         # the paper's rule on the first step of the descent: double tau when TAO took the
         # full first step, else keep the step it accepted
         first = self._first_step if self._first_step is not None else step

@@ -207,7 +207,8 @@ class QuasiNewton:
         """At most ``steps`` steps from u (updated in place) with this history and initial
         Hessian; after a failed line search from a quasi-Newton step, u back at the last
         iterate, the history cleared and the rest of the steps from there.  Returns (steps
-        taken, a failed one not counted; TAO's reason of the last solve).  Collective."""
+        taken, a failed one not counted; TAO's reason of the last solve; the last accepted
+        step length, 0 after a failure, as LMVM reports it).  Collective."""
         self.history, self.h0 = history, h0
         taken = 0
         while True:
@@ -219,11 +220,11 @@ class QuasiNewton:
             reason = tao.getConvergedReason()
             # (PETSc 3.18 turns a failure on the last allowed step into DIVERGED_MAXITS)
             if not (self.failed or reason == compat.TAO_REASON.DIVERGED_LS_FAILURE):
-                return taken, reason
+                return taken, reason, compat.tao_step_length(tao)
             if self.stepped:  # the line search's trial is not an iterate: back to the last
                 self.x_old.copy(u)
             if not self.quasi_newton or taken >= steps:
-                return taken, compat.TAO_REASON.DIVERGED_LS_FAILURE
+                return taken, compat.TAO_REASON.DIVERGED_LS_FAILURE, 0.0
             history.clear()
 
     def destroy(self, tao=None) -> None:
