@@ -82,6 +82,9 @@ OPTIONS = [
      "falls below this fraction of the smallest det where the descent started is rejected "
      "like a fold (0: none; -1: 0.75 with -h0 elastic, trace and anisotropic, and with "
      "tangent in 3D; none otherwise)"),
+    ("blend", str, "on", "-descent lbfgs: where the unit quasi-Newton step would fold a cell "
+     "or take it below the det floor, the direction on its nodes is H_i^-1 g (half of it on "
+     "the ring around them): on or off"),
     ("stop", str, "gradient", "stopping test of a level: gradient (-gtol and -ftol) or change "
      "(the paper's: the change of (V, Phi_i) below -threshold twice)"),
     ("gtol", float, 1e-2, "converged when sqrt(g^T R^-1 g) of dE/du at the optimal V has fallen "
@@ -203,6 +206,7 @@ class Parameters:
     h0_scale: float = _D["h0_scale"]
     h0_renew: int = _D["h0_renew"]
     det_floor: float = _D["det_floor"]
+    blend: str = _D["blend"]
     checkpoint_every: int = _D["checkpoint_every"]
     gtol: float = _D["gtol"]
     ftol: float = _D["ftol"]
@@ -361,6 +365,8 @@ class Parameters:
         if self.det_floor > 0 and self.descent == "reduced":
             raise UserError("-det_floor applies to the descents of each shape (-descent "
                             "lbfgs, lmvm or sd), not to -descent reduced")
+        if self.blend not in ("on", "off"):
+            raise UserError(f"-blend {self.blend}: expected on or off")
         if self.h0_renew < 0:
             raise UserError(f"-h0_renew {self.h0_renew}: must be at least 1 (or 0: the "
                             "default of the dimension)")

@@ -345,15 +345,25 @@ def test_option_names_checked():
     assert unverified == ["phi_tao_bnk_max_cg_its"]  # nothing like it listed: asked at the end
 
 
-def test_solver_options_listed_silently(comm, capfd):
-    from petscavg.cli import solver_option_names
+def test_solver_options_listed_silently():
+    """The solvers' options are read from PETSc's -help text, captured, not printed.  In a
+    process of its own, as in a run (the check comes before any solver exists): PETSc prints
+    the help of an options prefix and title only once per process, and a solver of the same
+    prefix made earlier (by another test) would take those lines out of the text."""
+    import subprocess
+    import sys
 
-    names = set(solver_option_names(comm))
+    code = ("import json; from petsc4py import PETSc; "
+            "from petscavg.cli import solver_option_names; "
+            "print(json.dumps(solver_option_names(PETSc.COMM_WORLD)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    names = set(json.loads(out.stdout))  # one line of JSON: nothing else was printed
     for name in ("v_ksp_type", "v_ksp_rtol", "seg_ksp_max_it", "phi_tao_monitor",
                  "phi_tao_ls_type", "phi_tao_lmvm_recycle", "riesz_pc_mg_galerkin",
                  "riesz_mg_levels_1_ksp_type", "riesz_mg_coarse_ksp_type"):
         assert name in names, name
-    assert capfd.readouterr().out == ""  # PETSc's help text was captured, not printed
 
 
 def test_never_used_asks_petsc():

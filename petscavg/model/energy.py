@@ -288,7 +288,7 @@ class LevelProblem:
         energy where the descent ended and for the gradient where the next one starts, at
         the same (u, V), and gets the same numbers without recomputing them."""
         memo = self._memo[i]
-        barrier = self._barrier(i)
+        barrier = self.barrier(i)
         # a remembered evaluation holds under another floor where its answer cannot change
         same_answer = memo is not None and (memo[4] == barrier or (
             memo[2].elastic < np.inf and memo[2].min_det > max(barrier, memo[4])))
@@ -320,7 +320,7 @@ class LevelProblem:
         comm = lev.comm.tompi4py()
         ug = lev.ghosted(u, dof=lev.dim)
         want = grad is not None
-        barrier = self._barrier(i)
+        barrier = self.barrier(i)
         # Folds first: a corner at det <= barrier is infinite energy whatever the rest, and
         # most trial steps of the line searches fold (a quarter of the evaluations of two
         # kidneys at 33^3, most of those early on a 65^3 level).  A line search backs off
@@ -375,7 +375,7 @@ class LevelProblem:
             lev.dav.restoreLocalVec(loc)
         return ShapeEnergy(float(w), float(f) / self.eps, float(mindet))
 
-    def _barrier(self, i: int) -> float:
+    def barrier(self, i: int) -> float:
         """The det at or below which a corner is a fold for shape i."""
         return max(CORNER_DET_MIN * self.level.h, self.det_floor[i])
 

@@ -50,6 +50,11 @@ folds, a tenth of it gives 93 % of the linear decrease), and the line search hal
 way back through trials of finite but higher energy, each a full evaluation.  The floor
 only cuts steps: a stationary point with det > 0 is one with the floor or without it.
 
+``-blend on`` (the default, ``-descent lbfgs``): where the unit quasi-Newton step would fold
+a cell or take it below the floor, the direction there is blended towards H_i^-1 g before
+the line search (``solvers/blend.py``), instead of every step of a compressed shape being
+halved along the whole direction.
+
 det D Phi <= 0 is infinite energy: the Armijo line search (default ``-phi_tao_ls_type armijo``)
 backs off from it and never accepts a fold.  Each shape keeps a step scale tau_i, the paper's
 step size: the objective is tau_i E_i, so TAO's unit first step is tau_i R^-1 dE; tau_i is
@@ -71,6 +76,7 @@ from ..profiling import event
 from .checks import set_up
 from .defaults import solver_defaults
 from . import lbfgs
+from .blend import FoldBlend
 from .riesz import SAFE_DAMPING, CoupledModel, RieszMap, RieszPC, TangentModel
 
 
@@ -197,7 +203,7 @@ class DeformationSolver:
 
     def __init__(self, problem: LevelProblem, riesz: RieszMap, steps: int, method: str,
                  h0: str = "metric", h0_scale: float = 1.0, renew: int = 4,
-                 det_floor: float = 0.0):
+                 det_floor: float = 0.0, blend: bool = False):
         self.problem = problem
         self.riesz = riesz
         lev = problem.level
@@ -232,12 +238,16 @@ class DeformationSolver:
             self.h0 = [initial_hessian(problem, i, riesz.sigma, h0, h0_scale)
                        for i in range(problem.n_shapes)]
         self.quasi: lbfgs.QuasiNewton | None = None
+        self.fold_blend: FoldBlend | None = None
         self.histories: list = []
         if method == "lbfgs":  # one TAO for all shapes, a history each (solvers/lbfgs.py)
             size = history_size(self.prefix, HISTORY_3D if lev.dim == 3 else 5)
             self.histories = [lbfgs.History(size, lbfgs.SINGLE_PRECISION[lev.dim])
                               for _ in range(problem.n_shapes)]
             self.quasi = lbfgs.QuasiNewton(self.gradient, self._objective_gradient)
+            if blend:  # -blend: the direction where its unit step folds (solvers/blend.py)
+                self.fold_blend = FoldBlend(problem, self.h0)
+                self.quasi.blend = lambda x, g, d: self.fold_blend(self.current, x, g, d)
             self.taos = [self._new_python_tao()]
         elif method != "sd":
             history_size(self.prefix, 0)  # a bad value: one line, before PETSc reads it
@@ -447,6 +457,8 @@ class DeformationSolver:
             history.destroy()
         if self.quasi is not None:
             self.quasi.destroy()
+        if self.fold_blend is not None:
+            self.fold_blend.destroy()
         for h0 in self.h0:
             if h0 is not self.riesz:
                 h0.destroy()

@@ -153,6 +153,8 @@ class QuasiNewton:
         self.quasi_newton = False  # the last direction used pairs of the history
         self.value = math.nan  # of the last evaluation
         self._start_value = math.nan  # at x_old
+        # blend(x, g, d): a quasi-Newton d adjusted where the unit step x - d folds (blend.py)
+        self.blend = None
 
     def objective_gradient(self, tao, x: PETSc.Vec, g: PETSc.Vec) -> float:
         self.value = self._objective(tao, x, g)
@@ -167,6 +169,8 @@ class QuasiNewton:
             history.clear()
             self.h0(g, d)
         self.quasi_newton = len(history) > 0
+        if self.quasi_newton and self.blend is not None:
+            self.blend(x, g, d)
         d.scale(-1.0)
         x.copy(self.x_old)
         g.copy(self.g_old)

@@ -266,7 +266,8 @@ class Averager:
         h0 = prm.h0_for(level.dim)
         descent = DeformationSolver(problem, riesz, prm.descent_steps, prm.descent, h0,
                                     prm.h0_scale, prm.h0_renew_for(level.dim),
-                                    prm.det_floor_for(h0, level.dim))
+                                    prm.det_floor_for(h0, level.dim),
+                                    prm.blend == "on")
         joint = None
         if prm.joint:
             joint = JointSegmentation(problem, self.shapes, inputs, masks, prm, eps)

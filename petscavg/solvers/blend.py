@@ -1,0 +1,120 @@
+"""The quasi-Newton direction where its unit step would fold: blended towards H_i^-1 g there
+(``-blend``, ``-descent lbfgs``).
+
+A shape that the descent compresses towards det = 0 limits every step of its line search:
+the L-BFGS direction d, good elsewhere, is too long on the few cells at the bottom of the
+volume term's barrier, and the step along the whole of d is halved until those cells stay
+above the det floor (``-det_floor``).  Measured on five KiTS19 kidneys at 65^3 (level 6 from
+one level-5 result, 2 ranks): the worst input's steps were 2^-4 to 2^-7 of d at every
+alternation, every rejected trial of the line searches (all of them) a fold or the floor,
+none Armijo's; that input held 78 % of the stopping test's |g|^2 after 200 alternations.
+The initial Hessian's direction d0 = H_i^-1 g on its own takes whole steps there (no history:
+every step accepted at length 1), the pairs of the history are what stretch d.
+
+So before the line search, where the unit step x - d folds a cell or takes it below the
+floor, the direction on that cell's nodes becomes d0, and on the ring of nodes around them
+(d0 + d) / 2; the cells that still fold are added, at most ``ROUNDS`` times; the line search
+then runs along the blended direction as before (and backs off from whatever still folds).
+Elsewhere d is unchanged, and where nothing folds at the unit step (the bars, all of their
+steps) the direction is d, bit for bit.  A blend that is no longer a descent direction
+(g^T d <= 0) is dropped.  The pair (s, y) that the step gives the history is the step taken,
+as always, so the history stays one of BFGS.  A stationary point is one with the blend or
+without it: the blend only changes the directions.
+
+Cost: an application of H_i^-1 (one V-cycle) and a pass over the cells' corners for a step
+whose unit trial folds, and a pass over the changed cells per round; nothing otherwise.
+Memory: three vectors of the level, shared by every shape.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from petsc4py import PETSc
+
+from ..kernels.fem import fold_cells
+
+# rounds of blending (each adds the cells that still fold)
+ROUNDS = 6
+
+
+class FoldBlend:
+    """``blend(i, x, g, d)``: d (the direction of the step x - d, d = H g) blended in place
+    towards ``h0[i]``'s H_i^-1 g on the cells where the unit step folds.  Collective."""
+
+    def __init__(self, problem, h0: list):
+        self.problem = problem
+        self.h0 = h0
+        lev = problem.level
+        self.trial = lev.dav.createGlobalVec()
+        self.d0 = lev.dav.createGlobalVec()
+        self.marks = lev.da.createGlobalVec()
+        # the owned nodes within the ghosted local array (z, y, x order)
+        self._owned = tuple(slice(s - gs, e - gs) for (s, e), (gs, _)
+                            in zip(lev.ranges[::-1], lev.ghost_ranges[::-1]))
+        self._out = np.empty(max(lev.num_cells, 1), dtype=np.int64)
+        self.blended = 0  # directions blended (a count for the log and the tests)
+
+    def _folding(self, i: int, x: PETSc.Vec, d: PETSc.Vec, cells=None) -> tuple:
+        """The owned cells (of ``cells``, or all) where x - d folds or falls below shape i's
+        floor, and how many over all ranks."""
+        lev = self.problem.level
+        self.trial.waxpy(-1.0, d, x)
+        ug = lev.ghosted(self.trial, dof=lev.dim)
+        corner = lev.corner if cells is None else np.ascontiguousarray(lev.corner[cells])
+        count = fold_cells(ug, corner, lev.h, self.problem.barrier(i), self._out)
+        found = self._out[:count].copy()
+        total = lev.comm.tompi4py().allreduce(count)
+        return (found if cells is None else cells[found]), total
+
+    def _ghosted_marks(self, marked: np.ndarray) -> np.ndarray:
+        """The nodes marked on any rank (``marked``: this rank's ghosted marks, 0 or 1),
+        as a ghosted boolean array in (z, y, x) order."""
+        lev = self.problem.level
+        loc = lev.da.getLocalVec()
+        loc.setArray(marked)
+        self.marks.set(0.0)
+        lev.da.localToGlobal(loc, self.marks, addv=PETSc.InsertMode.ADD_VALUES)
+        lev.da.globalToLocal(self.marks, loc)
+        out = loc.getArray(readonly=True).reshape(lev.ghost_shape[::-1]) > 0
+        lev.da.restoreLocalVec(loc)
+        return out
+
+    def __call__(self, i: int, x: PETSc.Vec, g: PETSc.Vec, d: PETSc.Vec) -> None:
+        cells, total = self._folding(i, x, d)
+        if total == 0:
+            return
+        lev = self.problem.level
+        self.h0[i].apply(g, self.d0)
+        dq = d.getArray(readonly=True).reshape(-1, lev.dim).copy()
+        d0 = self.d0.getArray(readonly=True).reshape(-1, lev.dim)
+        marked = np.zeros(lev.num_ghost)
+        for _ in range(ROUNDS):
+            marked[lev.corner[cells].ravel()] = 1.0
+            core = self._ghosted_marks(marked)
+            marked[:] = core.ravel()
+            ring = core.copy()  # the nodes within one node of a marked one (box)
+            for axis in range(ring.ndim):
+                lo = [slice(None)] * ring.ndim
+                hi = [slice(None)] * ring.ndim
+                lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+                grown = ring.copy()
+                grown[tuple(hi)] |= ring[tuple(lo)]
+                grown[tuple(lo)] |= ring[tuple(hi)]
+                ring = grown
+            alpha = (1.0 - 0.5 * (core.astype(float) + ring))[self._owned].ravel()
+            d.setArray((d0 + alpha.reshape(-1, 1) * (dq - d0)).ravel())
+            # only the cells with a changed corner can fold anew (alpha of the ghosts from
+            # their owners: a ghost's ring may hold nodes this rank does not see)
+            self.marks.setArray(alpha)
+            changed = np.flatnonzero((lev.ghosted(self.marks)[lev.corner] < 1.0).any(axis=1))
+            cells, total = self._folding(i, x, d, changed)
+            if total == 0:
+                break
+        if d.dot(g) > 0.0:
+            self.blended += 1
+        else:  # not a descent direction: the quasi-Newton one after all
+            d.setArray(dq.ravel())
+
+    def destroy(self) -> None:
+        for vec in (self.trial, self.d0, self.marks):
+            vec.destroy()

@@ -1,0 +1,85 @@
+"""The blend of the quasi-Newton direction where its unit step folds (``-blend``,
+solvers/blend.py): the cells that fold get the initial Hessian's direction, the ring around
+them half of it, the rest keeps the quasi-Newton direction bit for bit, and nothing folds
+after; a direction whose unit step folds nowhere is left alone.  On 1 and 2 ranks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from petsc4py import PETSc
+
+from problems import small_problem, smooth_displacement
+
+from petscavg.options import Parameters
+from petscavg.solvers.blend import FoldBlend
+from petscavg.solvers.riesz import RieszMap
+
+
+def _setup(dim):
+    problem, lev, params = small_problem(dim=dim, level=4)
+    riesz = RieszMap(lev, params.sigma)
+    x = smooth_displacement(lev, 0.05 * lev.h, seed=4)
+    g = smooth_displacement(lev, 1.0, seed=5)  # a dual vector
+    d0 = lev.dav.createGlobalVec()
+    riesz.apply(g, d0)
+    scale = 0.1 * lev.h / d0.norm(PETSc.NormType.INFINITY)  # max |d0| = h / 10
+    g.scale(scale)
+    riesz.apply(g, d0)  # H^-1 g of this g, as the blend computes it
+    return problem, lev, riesz, x, g, d0
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim", [2, 3])
+def test_folding_cells_get_the_initial_hessians_direction(dim):
+    problem, lev, riesz, x, g, d0 = _setup(dim)
+    blend = FoldBlend(problem, [riesz])
+    try:
+        coords = lev.node_coordinates()
+        centre = np.full(dim, 0.5)
+        dist = np.max(np.abs(coords - centre), axis=1) / lev.h  # in nodes, max norm
+        d = d0.duplicate()
+        d0.copy(d)
+        dq = d.getArray().reshape(-1, dim)
+        dq[dist < 0.5, 0] += 2.0 * lev.h  # x - d moves the centre node 2 h: its cells fold
+        d.setArray(dq.ravel())
+        quasi = dq.copy()
+        assert blend._folding(0, x, d)[1] > 0
+        assert d.dot(g) > 0
+        blend(0, x, g, d)
+        assert blend._folding(0, x, d)[1] == 0  # nothing folds at the unit step
+        assert blend.blended == 1
+        out = d.getArray().reshape(-1, dim)
+        initial = d0.getArray().reshape(-1, dim)
+        core, ring, far = dist < 1.5, (dist > 1.5) & (dist < 2.5), dist > 2.5
+        assert np.array_equal(out[core], initial[core])
+        assert np.allclose(out[ring], 0.5 * (initial[ring] + quasi[ring]), rtol=0, atol=1e-15)
+        assert np.array_equal(out[far], quasi[far])
+        assert d.dot(g) > 0
+    finally:
+        blend.destroy()
+        riesz.destroy()
+        problem.destroy()
+
+
+@pytest.mark.mpi
+def test_a_direction_that_folds_nowhere_is_left_alone():
+    problem, lev, riesz, x, g, d0 = _setup(3)
+    blend = FoldBlend(problem, [riesz])
+    try:
+        before = d0.getArray().copy()
+        blend(0, x, g, d0)
+        assert np.array_equal(d0.getArray(), before)
+        assert blend.blended == 0
+    finally:
+        blend.destroy()
+        riesz.destroy()
+        problem.destroy()
+
+
+def test_blend_is_on_by_default_and_checked():
+    from petscavg.errors import UserError
+
+    assert Parameters().blend == "on"
+    with pytest.raises(UserError, match="-blend maybe: expected on or off"):
+        Parameters(blend="maybe").validate()
