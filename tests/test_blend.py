@@ -12,7 +12,7 @@ from petsc4py import PETSc
 from problems import small_problem, smooth_displacement
 
 from petscavg.options import Parameters
-from petscavg.solvers.blend import FoldBlend
+from petscavg.solvers.blend import QUIET, FoldBlend
 from petscavg.solvers.riesz import RieszMap
 
 
@@ -75,6 +75,49 @@ def test_a_direction_that_folds_nowhere_is_left_alone():
         blend.destroy()
         riesz.destroy()
         problem.destroy()
+
+
+@pytest.mark.mpi
+def test_a_quiet_shape_is_checked_again_after_a_fold():
+    """After QUIET checks that found no fold, a shape's steps go unchecked until one of its
+    evaluations folds; restart() (with the histories) checks every shape again."""
+    problem, lev, riesz, x, g, d0 = _setup(3)
+    blend = FoldBlend(problem, [riesz, riesz])
+    try:
+        for _ in range(QUIET + 3):
+            blend(0, x, g, d0)
+        assert blend.checked == QUIET
+        blend(1, x, g, d0)  # the other shape has its own count
+        assert blend.checked == QUIET + 1
+        assert np.isinf(problem.shape_energy(0, _folded(lev), _average(lev)).elastic)
+        assert problem.folds == [1, 0]
+        blend(0, x, g, d0)
+        assert blend.checked == QUIET + 2  # checked after the fold, and found none
+        blend(0, x, g, d0)
+        assert blend.checked == QUIET + 2
+        blend.restart()
+        blend(0, x, g, d0)
+        assert blend.checked == QUIET + 3
+    finally:
+        blend.destroy()
+        riesz.destroy()
+        problem.destroy()
+
+
+def _folded(lev):
+    """The centre node moved by 2 h along x: its cells fold."""
+    u = lev.dav.createGlobalVec()
+    dist = np.max(np.abs(lev.node_coordinates() - 0.5), axis=1) / lev.h
+    arr = np.zeros((dist.size, lev.dim))
+    arr[dist < 0.5, 0] = 2.0 * lev.h
+    u.setArray(arr.ravel())
+    return u
+
+
+def _average(lev):
+    V = lev.da.createGlobalVec()
+    V.set(1.0)
+    return V
 
 
 def test_blend_is_on_by_default_and_checked():

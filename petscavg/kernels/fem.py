@@ -379,13 +379,12 @@ def _corner_volume_3d(u, corner, h, omega, weight, r, s, want, grad):
 
 
 @njit(**_OPTS)
-def _cell_min_det(u, corner, e, h):
+def _cell_min_det(u, corner, e, h, F):
     """The smallest det D Phi at the corners of cell e (2^d corners, numbered by their bits
-    (x, y, z)), by the edge differences of :func:`corner_volume`."""
+    (x, y, z)), by the edge differences of :func:`corner_volume`; ``F``: 3 x 3 scratch."""
     d = u.shape[1]
     inv_h = 1.0 / h
     best = np.inf
-    F = np.empty((3, 3))
     for a in range(corner.shape[1]):
         for k in range(d):
             lo = corner[e, a & ~(1 << k)]
@@ -409,9 +408,10 @@ def _cell_min_det(u, corner, e, h):
 def fold_cells(u, corner, h, barrier, out):
     """Write into ``out`` the first owned cells (up to its length) with a corner at
     det D Phi <= barrier; returns how many were written."""
+    F = np.empty((3, 3))  # once: an array made per cell would cost more than the cell
     count = 0
     for e in range(corner.shape[0]):
-        if not _cell_min_det(u, corner, e, h) > barrier:
+        if not _cell_min_det(u, corner, e, h, F) > barrier:
             out[count] = e
             count += 1
             if count == out.shape[0]:
@@ -423,8 +423,9 @@ def fold_cells(u, corner, h, barrier, out):
 def lowest_det_of(u, corner, h, cells):
     """The smallest det D Phi at the corners of the given cells (inf for none)."""
     best = np.inf
+    F = np.empty((3, 3))
     for e in cells:
-        det = _cell_min_det(u, corner, e, h)
+        det = _cell_min_det(u, corner, e, h, F)
         if det != det:
             return det
         if det < best:

@@ -111,6 +111,7 @@ class LevelProblem:
         self._memo: list = [None] * self.n_shapes  # [u, V, terms, gradient or None]
         # per shape, the owned cells where its last folding evaluation folded
         self._folded = [np.zeros(0, dtype=np.int64) for _ in range(self.n_shapes)]
+        self.folds = [0] * self.n_shapes  # and how many of its evaluations folded
         # per shape, a det floor above the barrier while a descent runs (0: none)
         self.det_floor = [0.0] * self.n_shapes
         self.evaluations = 0  # of one shape's energy (computed, not remembered)
@@ -329,7 +330,7 @@ class LevelProblem:
         seen = lowest_det_of(ug, lev.corner, lev.h, self._folded[i])
         lowest = self._reduce_folds(seen > barrier, seen)
         if lowest is not None:
-            return self._fold(grad, lowest)
+            return self._fold(i, grad, lowest)
         t0 = time.perf_counter()
         gc = np.zeros((lev.num_ghost, lev.dim)) if want else np.zeros((1, lev.dim))
         wc, corner_det = corner_volume(ug, lev.corner, lev.h, self.omega_nodes[i],
@@ -342,7 +343,7 @@ class LevelProblem:
             out = np.empty(16, dtype=np.int64)  # only where this rank's own cells fold
             count = 0 if ok else fold_cells(ug, lev.corner, lev.h, barrier, out)
             self._folded[i] = out[:count].copy()
-            return self._fold(grad, lowest)
+            return self._fold(i, grad, lowest)
         vbox, lo, shape = self._box_values(i, ug, V)
         g = np.zeros((lev.num_ghost, lev.dim, 2)) if want else np.zeros((1, lev.dim, 2))
         t0 = time.perf_counter()
@@ -379,16 +380,15 @@ class LevelProblem:
         """The det at or below which a corner is a fold for shape i."""
         return max(CORNER_DET_MIN * self.level.h, self.det_floor[i])
 
-    @staticmethod
-    def _fold(grad: PETSc.Vec | None, lowest: float) -> ShapeEnergy:
-        """The energy of a fold: infinite, with a zero gradient."""
+    def _fold(self, i: int, grad: PETSc.Vec | None, lowest: float) -> ShapeEnergy:
+        """The energy of shape i's fold: infinite, with a zero gradient."""
+        self.folds[i] += 1
         if grad is not None:
             grad.set(0.0)
         return ShapeEnergy(np.inf, np.nan, lowest)
 
     def _reduce_folds(self, ok: bool, det: float) -> float | None:
-        """The smallest det over the ranks if some rank folds (not ok), else None.
-        Collective."""
+        """The smallest det over the ranks if some rank folds (not ok), else None.  Collective."""
         both = np.array([det, float(ok)])
         self.level.comm.tompi4py().Allreduce(MPI.IN_PLACE, both, op=MPI.MIN)
         return None if both[1] else float(both[0])

@@ -22,7 +22,13 @@ as always, so the history stays one of BFGS.  A stationary point is one with the
 without it: the blend only changes the directions.
 
 Cost: an application of H_i^-1 (one V-cycle) and a pass over the cells' corners for a step
-whose unit trial folds, and a pass over the changed cells per round; nothing otherwise.
+whose unit trial folds, and a pass over the changed cells per round.  The check itself is a
+pass over the corners (about 130 ns per cell in 3D, as much as the energy's own corner pass):
+on five kidneys at 33^3 it took 8.1 s of the descents' 61 s, and 167 of its 3900 checks
+found a fold.  So a shape whose last ``QUIET`` checks found none is checked again only after
+a trial of its line searches has folded (the energy counts them, ``LevelProblem.folds``):
+3.2 s there.  The counts start afresh with the quasi-Newton histories, so that a level
+continued from a checkpoint goes on exactly as one never interrupted.
 Memory: three vectors of the level, shared by every shape.
 """
 
@@ -32,9 +38,13 @@ import numpy as np
 from petsc4py import PETSc
 
 from ..kernels.fem import fold_cells
+from ..profiling import event
 
 # rounds of blending (each adds the cells that still fold)
 ROUNDS = 6
+# a shape whose unit steps folded at none of its last QUIET checks is checked again only
+# after a trial of one of its line searches folds
+QUIET = 8
 
 
 class FoldBlend:
@@ -53,6 +63,14 @@ class FoldBlend:
                             in zip(lev.ranges[::-1], lev.ghost_ranges[::-1]))
         self._out = np.empty(max(lev.num_cells, 1), dtype=np.int64)
         self.blended = 0  # directions blended (a count for the log and the tests)
+        self.checked = 0  # unit steps checked for folds
+        self.restart()
+
+    def restart(self) -> None:
+        """Every shape checked from its next step on (with the quasi-Newton histories: a
+        level continued from a checkpoint goes on as one never interrupted)."""
+        self.quiet = [0] * self.problem.n_shapes  # checks since the last that found a fold
+        self._folds = list(self.problem.folds)  # the shapes' folded evaluations so far
 
     def _folding(self, i: int, x: PETSc.Vec, d: PETSc.Vec, cells=None) -> tuple:
         """The owned cells (of ``cells``, or all) where x - d folds or falls below shape i's
@@ -80,9 +98,20 @@ class FoldBlend:
         return out
 
     def __call__(self, i: int, x: PETSc.Vec, g: PETSc.Vec, d: PETSc.Vec) -> None:
+        with event("blend"):  # -log_view
+            self._blend(i, x, g, d)
+
+    def _blend(self, i: int, x: PETSc.Vec, g: PETSc.Vec, d: PETSc.Vec) -> None:
+        folded = self.problem.folds[i] != self._folds[i]  # since shape i's last step
+        self._folds[i] = self.problem.folds[i]
+        if self.quiet[i] >= QUIET and not folded:
+            return
+        self.checked += 1
         cells, total = self._folding(i, x, d)
         if total == 0:
+            self.quiet[i] += 1
             return
+        self.quiet[i] = 0
         lev = self.problem.level
         self.h0[i].apply(g, self.d0)
         dq = d.getArray(readonly=True).reshape(-1, lev.dim).copy()

@@ -295,6 +295,8 @@ class DeformationSolver:
                 tao.destroy()
                 self.taos[i] = self._new_tao(i)
         self._stale = [True] * self.problem.n_shapes
+        if self.fold_blend is not None:
+            self.fold_blend.restart()
 
     def state(self) -> dict:
         """What the next descents depend on besides u and V (after restart_histories)."""
