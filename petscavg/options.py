@@ -82,9 +82,9 @@ OPTIONS = [
      "falls below this fraction of the smallest det where the descent started is rejected "
      "like a fold (0: none; -1: 0.75 with -h0 elastic, trace and anisotropic, and with "
      "tangent in 3D; none otherwise)"),
-    ("blend", str, "on", "-descent lbfgs: where the unit quasi-Newton step would fold a cell "
+    ("blend", str, "auto", "-descent lbfgs: where the unit quasi-Newton step would fold a cell "
      "or take it below the det floor, the direction on its nodes is H_i^-1 g (half of it on "
-     "the ring around them): on or off"),
+     "the ring around them): on, off, or auto (on in 3D, off in 2D)"),
     ("stop", str, "gradient", "stopping test of a level: gradient (-gtol and -ftol) or change "
      "(the paper's: the change of (V, Phi_i) below -threshold twice)"),
     ("gtol", float, 1e-2, "converged when sqrt(g^T R^-1 g) of dE/du at the optimal V has fallen "
@@ -242,6 +242,10 @@ class Parameters:
     def shape_list(self) -> list[str]:
         return [s.strip() for s in self.shapes.split(",") if s.strip()]
 
+    def blend_for(self, dim: int) -> bool:
+        """-blend with auto resolved: on in 3D, off in 2D (measured in solvers/blend.py)."""
+        return self.blend == "on" or (self.blend == "auto" and dim == 3)
+
     def h0_for(self, dim: int) -> str:
         """The initial Hessian -h0 names, with auto resolved: tangent in 2D; trace in 3D
         (where the tangent model's matrix costs 5.7 kB per node and shape: the trace model
@@ -365,8 +369,8 @@ class Parameters:
         if self.det_floor > 0 and self.descent == "reduced":
             raise UserError("-det_floor applies to the descents of each shape (-descent "
                             "lbfgs, lmvm or sd), not to -descent reduced")
-        if self.blend not in ("on", "off"):
-            raise UserError(f"-blend {self.blend}: expected on or off")
+        if self.blend not in ("on", "off", "auto"):
+            raise UserError(f"-blend {self.blend}: expected on, off or auto")
         if self.h0_renew < 0:
             raise UserError(f"-h0_renew {self.h0_renew}: must be at least 1 (or 0: the "
                             "default of the dimension)")

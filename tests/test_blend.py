@@ -120,9 +120,10 @@ def _average(lev):
     return V
 
 
-def test_blend_is_on_by_default_and_checked():
+def test_blend_is_on_in_3d_by_default_and_checked():
     from petscavg.errors import UserError
 
-    assert Parameters().blend == "on"
-    with pytest.raises(UserError, match="-blend maybe: expected on or off"):
+    assert Parameters().blend_for(3) and not Parameters().blend_for(2)
+    assert Parameters(blend="on").blend_for(2) and not Parameters(blend="off").blend_for(3)
+    with pytest.raises(UserError, match="-blend maybe: expected on, off or auto"):
         Parameters(blend="maybe").validate()

@@ -21,6 +21,21 @@ steps) the direction is d, bit for bit.  A blend that is no longer a descent dir
 as always, so the history stays one of BFGS.  A stationary point is one with the blend or
 without it: the blend only changes the directions.
 
+Measured (2 ranks, the default settings otherwise; README "Steps that fold"): five KiTS19
+kidneys with inputs/kidneys3d.opts at the default levels 4-6, one run after the other,
+516.5 s with the blend as it is against 675.7 s without it (65^3 converged in 122
+alternations and 2069 evaluations against 172 and 3787, to energy 6.733539e6 against
+6.733544e6; mean / worst Dice 0.972 / 0.960 both), and in an earlier run 778.4 s with
+every unit step checked (no ``QUIET``, below; 142 alternations, 2518 evaluations); two
+cylinders (inputs/cylinders3d.opts) 106.4 s against 103.5 s, 62 alternations at 65^3 either
+way, the same energy to 1e-6.  In 2D, where a unit step folds only at det 0 (no floor with the
+tangent model), it went both ways, and the quiet shapes below made it worse (with every
+step checked in brackets): MPEG-7 Bone-1, 10, 11 68.1 s (29.0 s) against 43.2 s without,
+level 7 at the 200-alternation cap in the first and the last, every level converged in
+the second; apple-1,2 63.8 s (33.5 s) against 29.0 s, two levels at the cap (two) against
+none; horse-1,2 14.8 s (18.3 s) against 21.6 s, every level converged in all three.
+So ``-blend auto`` (the default) is on in 3D and off in 2D.
+
 Cost: an application of H_i^-1 (one V-cycle) and a pass over the cells' corners for a step
 whose unit trial folds, and a pass over the changed cells per round.  The check itself is a
 pass over the corners (about 130 ns per cell in 3D, as much as the energy's own corner pass):
@@ -62,7 +77,7 @@ class FoldBlend:
         self._owned = tuple(slice(s - gs, e - gs) for (s, e), (gs, _)
                             in zip(lev.ranges[::-1], lev.ghost_ranges[::-1]))
         self._out = np.empty(max(lev.num_cells, 1), dtype=np.int64)
-        self.blended = 0  # directions blended (a count for the log and the tests)
+        self.blended = 0  # directions blended (counts for the tests and for profiling)
         self.checked = 0  # unit steps checked for folds
         self.restart()
 

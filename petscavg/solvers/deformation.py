@@ -50,7 +50,7 @@ folds, a tenth of it gives 93 % of the linear decrease), and the line search hal
 way back through trials of finite but higher energy, each a full evaluation.  The floor
 only cuts steps: a stationary point with det > 0 is one with the floor or without it.
 
-``-blend on`` (the default, ``-descent lbfgs``): where the unit quasi-Newton step would fold
+``-blend on`` (3D's default, ``-descent lbfgs``): where the unit quasi-Newton step would fold
 a cell or take it below the floor, the direction there is blended towards H_i^-1 g before
 the line search (``solvers/blend.py``), instead of every step of a compressed shape being
 halved along the whole direction.

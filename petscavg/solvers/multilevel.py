@@ -267,7 +267,7 @@ class Averager:
         descent = DeformationSolver(problem, riesz, prm.descent_steps, prm.descent, h0,
                                     prm.h0_scale, prm.h0_renew_for(level.dim),
                                     prm.det_floor_for(h0, level.dim),
-                                    prm.blend == "on")
+                                    prm.blend_for(level.dim))
         joint = None
         if prm.joint:
             joint = JointSegmentation(problem, self.shapes, inputs, masks, prm, eps)
