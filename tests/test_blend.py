@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from petsc4py import PETSc
 
-from problems import small_problem, smooth_displacement
+from problems import identity_start, small_problem, smooth_displacement
 
 from petscavg.options import Parameters
 from petscavg.solvers.blend import QUIET, FoldBlend
@@ -127,3 +127,30 @@ def test_blend_is_on_in_3d_by_default_and_checked():
     assert Parameters(blend="on").blend_for(2) and not Parameters(blend="off").blend_for(3)
     with pytest.raises(UserError, match="-blend maybe: expected on, off or auto"):
         Parameters(blend="maybe").validate()
+
+
+@pytest.mark.mpi
+def test_the_counts_restart_with_the_histories():
+    """restart_histories (at every checkpoint, interrupted or not) starts every shape's
+    count afresh: what a run restarted from a checkpoint has at its start."""
+    from petscavg.solvers.deformation import DeformationSolver
+
+    problem, lev, params = small_problem(dim=3, level=4)
+    riesz = RieszMap(lev, params.sigma)
+    zeros, V, vsolver = identity_start(problem, lev, params)
+    solver = DeformationSolver(problem, riesz, 2, "lbfgs", "elastic", blend=True)
+    u = lev.dav.createGlobalVec()
+    try:
+        u.set(0.0)
+        for _ in range(3):
+            solver.descend(0, u, V)
+        blend = solver.fold_blend
+        assert blend.checked > 0  # quasi-Newton steps were checked
+        blend.quiet = [QUIET] * problem.n_shapes
+        problem.folds[1] += 1
+        solver.restart_histories()
+        assert blend.quiet == [0] * problem.n_shapes and blend._folds == problem.folds
+    finally:
+        for obj in (u, solver, *zeros, V, vsolver, riesz, problem):
+            obj.destroy()
+        lev.destroy()
