@@ -35,9 +35,7 @@ def test_folding_cells_get_the_initial_hessians_direction(dim):
     problem, lev, riesz, x, g, d0 = _setup(dim)
     blend = FoldBlend(problem, [riesz])
     try:
-        coords = lev.node_coordinates()
-        centre = np.full(dim, 0.5)
-        dist = np.max(np.abs(coords - centre), axis=1) / lev.h  # in nodes, max norm
+        dist = _centre_distance(lev)
         d = d0.duplicate()
         d0.copy(d)
         dq = d.getArray().reshape(-1, dim)
@@ -104,10 +102,15 @@ def test_a_quiet_shape_is_checked_again_after_a_fold():
         problem.destroy()
 
 
+def _centre_distance(lev):
+    """Each owned node's distance from the centre of the box, in nodes (max norm)."""
+    return np.max(np.abs(lev.node_coordinates() - 0.5), axis=1) / lev.h
+
+
 def _folded(lev):
     """The centre node moved by 2 h along x: its cells fold."""
     u = lev.dav.createGlobalVec()
-    dist = np.max(np.abs(lev.node_coordinates() - 0.5), axis=1) / lev.h
+    dist = _centre_distance(lev)
     arr = np.zeros((dist.size, lev.dim))
     arr[dist < 0.5, 0] = 2.0 * lev.h
     u.setArray(arr.ravel())

@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import numpy as np
 from petsc4py import PETSc
+from scipy import ndimage
 
 from ..kernels.fem import fold_cells
 from ..profiling import event
@@ -77,6 +78,7 @@ class FoldBlend:
         self._owned = tuple(slice(s - gs, e - gs) for (s, e), (gs, _)
                             in zip(lev.ranges[::-1], lev.ghost_ranges[::-1]))
         self._out = np.empty(max(lev.num_cells, 1), dtype=np.int64)
+        self._box = np.ones((3,) * lev.dim, dtype=bool)  # a node and its 3^d - 1 neighbours
         self.blended = 0  # directions blended (counts for the tests and for profiling)
         self.checked = 0  # unit steps checked for folds
         self.restart()
@@ -136,15 +138,7 @@ class FoldBlend:
             marked[lev.corner[cells].ravel()] = 1.0
             core = self._ghosted_marks(marked)
             marked[:] = core.ravel()
-            ring = core.copy()  # the nodes within one node of a marked one (box)
-            for axis in range(ring.ndim):
-                lo = [slice(None)] * ring.ndim
-                hi = [slice(None)] * ring.ndim
-                lo[axis], hi[axis] = slice(None, -1), slice(1, None)
-                grown = ring.copy()
-                grown[tuple(hi)] |= ring[tuple(lo)]
-                grown[tuple(lo)] |= ring[tuple(hi)]
-                ring = grown
+            ring = ndimage.binary_dilation(core, self._box)  # within one node (box) of one
             alpha = (1.0 - 0.5 * (core.astype(float) + ring))[self._owned].ravel()
             d.setArray((d0 + alpha.reshape(-1, 1) * (dq - d0)).ravel())
             # only the cells with a changed corner can fold anew (alpha of the ghosts from
