@@ -221,7 +221,7 @@ def test_fold_cells_agree_with_the_corner_rule(dim):
     det, the cells whose corners fold, and a NaN displacement as a fold."""
     from problems import smooth_displacement
 
-    from petscavg.kernels.fem import corner_volume, fold_cells, lowest_det_of
+    from petscavg.kernels.corners import corner_volume, fold_cells, lowest_det_of
 
     lev = _assembly_level(dim)
     u = smooth_displacement(lev, 0.3, seed=2)

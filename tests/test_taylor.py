@@ -94,9 +94,9 @@ def test_phase_field_gradient(dim, composition):
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_corner_rule_against_a_plain_reference(dim):
-    """kernels.fem.corner_volume (edge differences, unrolled) equals the corner rule written
+    """kernels.corners.corner_volume (edge differences, unrolled) equals the corner rule written
     with numpy from the basis gradients at the corners; its gradient passes a Taylor test."""
-    from petscavg.kernels.fem import corner_volume
+    from petscavg.kernels.corners import corner_volume
     from petscavg.kernels.quadrature import corners, q1_basis
 
     n = 9

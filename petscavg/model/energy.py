@@ -29,8 +29,8 @@ from ..errors import UserError
 from ..kernels import assembly, smooth
 from ..kernels.elasticity import density
 from ..kernels.tangent import coupled_stencil, trace_stiffness
-from ..kernels.fem import (cell_values, corner_volume, element_quadratic, fold_cells,
-                           gradient_norm2, lowest_det_of)
+from ..kernels.corners import corner_volume, fold_cells, lowest_det_of
+from ..kernels.fem import cell_values, element_quadratic, gradient_norm2
 from ..kernels.quadrature import reference_matrices
 
 

@@ -115,7 +115,7 @@ def fma_peak(width: int = 128, flops: float = 2e9, repeats: int = 5) -> float:
 # flops of the energy-and-gradient kernel per Gauss point
 #
 # Counted from the source of ``kernels.assembly._shape_energy_{2,3}d`` with the branch-free
-# density (``elasticity.density_stress_{2,3}d_simd``), plus ``kernels.fem.corner_volume``
+# density (``elasticity.density_stress_{2,3}d_simd``), plus ``kernels.corners.corner_volume``
 # (timed with it), at the default material p = q = 4, r = s = 2 (in 3D a2 = 0: the variant
 # without the area term) and the Q1 composition.  Every multiply, add, subtract and divide
 # is 1 flop (there are no sqrt and no FMAs: the kernels are compiled without contraction);
@@ -149,6 +149,8 @@ def fma_peak(width: int = 128, flops: float = 2e9, repeats: int = 5) -> float:
 #   corner volume: 36 edge differences / h per cell (9 per point); per corner F + I 3,
 #       cof F 27, det 5, Gamma and Gamma' 7, weight 1, sum 2 (45);
 #       gradient: d Gamma / h 2, 9 x (product, +=, -=) 27 (29)                          83
+#       (``_corner_volume_3d`` takes the differences of an edge and the products of its
+#       two ends once per corner, twice per edge: not counted, like the selects)
 #   --------------------------------------------------------------------------------------
 #   with the gradient 724 = inputs 39 + Phi and D Phi 195 + density, stress and weights
 #   105 + locate, v o Phi, mismatch and sums 104 + gradient accumulation 198 + corners 83;

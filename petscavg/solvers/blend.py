@@ -53,7 +53,7 @@ import numpy as np
 from petsc4py import PETSc
 from scipy import ndimage
 
-from ..kernels.fem import fold_cells
+from ..kernels.corners import fold_cells
 from ..profiling import event
 
 # rounds of blending (each adds the cells that still fold)
