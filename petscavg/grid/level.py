@@ -233,9 +233,10 @@ class Level:
         ``stencil`` (box nodes, 3^d) of the node box [lo, lo + shape) (:meth:`cell_box`):
         each entry's contributions of every rank added (the box's upper layer belongs
         partly to the next ranks), one entry at a time through a scalar local-to-global sum,
-        into ``out`` (3^d, owned nodes, in the order of the global vector's array; its dtype
-        rounds them).  Returns each row's sum of the entries before rounding (float64).
-        Collective."""
+        into ``out`` (lines, 3^d, nodes per line: the owned nodes in the order of the global
+        vector's array, x fastest, one line of x after the other, each line's entries one
+        after the other; its dtype rounds them).  Returns each row's sum of the entries
+        before rounding (float64, in the order of the global vector's array).  Collective."""
         d = self.dim
         gs = np.array([s for s, _ in self.ghost_ranges])
         inner = tuple(slice(lo[k] - gs[k], lo[k] - gs[k] + shape[k]) for k in reversed(range(d)))
@@ -250,7 +251,7 @@ class Level:
             self.da.localToGlobal(loc, glob, addv=PETSc.InsertMode.ADD_VALUES)
             entry = glob.getArray(readonly=True)
             sums += entry
-            out[o] = entry
+            out[:, o, :] = entry.reshape(out.shape[0], out.shape[2])
         loc.destroy()
         glob.destroy()
         return sums

@@ -3,15 +3,19 @@ matrix.
 
 An assembled 27-point AIJ matrix takes about 330 bytes per node in 3D (values, column indices
 and PETSc's row data); the rows here take 116: the off-diagonal entries in single precision
-(27 x 4 bytes per node, stored entry by entry, the centre unused) and the diagonal in double
+(27 x 4 bytes per node, the centre unused) and the diagonal in double
 precision, computed so that each row keeps its exact sum (the diagonal is the row's sum less
 its rounded off-diagonal entries).  So the operator is exact on constants: the stiffness part
 of M[m] + K[s] has zero row sums, and rounding its entries alone would change A 1 = M 1 by
 about 1e-7 s h^(d-1) per row against m h^d, which for the smooth modes of a fine grid
 (h = 1/512, s / m = 1e8 in the models) is not small.  With the row sums kept, the error on a
 smooth u of wavelength L is the rounded entries times the differences of u, 1e-7 L / h
-relative to K u.  Applied by a compiled loop (``kernels.fem.stencil_apply``) after a ghost
-update of x; as a MATPYTHON it has ``mult`` and ``getDiagonal`` (the V-cycles' Jacobi
+relative to K u.  The entries are stored line by line along x, each line's 3^d entries one
+after the other (``rows[line, offset, node of the line]``): the compiled loop that applies
+them (``kernels.fem.stencil_apply``, after a ghost update of x) then reads the rows as one
+stream instead of 3^d (measured at 65^3 on one rank: 15 ns per node against 28 when they
+were stored entry by entry over all nodes; 18 against 19 at 129^3, where the lines are
+longer); as a MATPYTHON it has ``mult`` and ``getDiagonal`` (the V-cycles' Jacobi
 smoothers), and each ``set_rows`` raises the matrix's state so that the preconditioners
 built on it are set up again.
 """
@@ -39,7 +43,8 @@ class StencilOperator:
         self._owned = np.array(list(level.owned_shape) + [1] * (3 - d), dtype=np.int64)
         self._x = level.da.createLocalVec()
         self.diagonal = level.da.createGlobalVec()
-        self.rows = np.zeros((3**d, self.diagonal.getLocalSize()), dtype=np.float32)
+        lines = int(np.prod(self._owned[1:]))
+        self.rows = np.zeros((lines, 3**d, self._owned[0]), dtype=np.float32)
         n = self.diagonal.getLocalSize()
         self.mat = PETSc.Mat().createPython(((n, None), (n, None)), _Context(self),
                                             comm=level.comm)
@@ -49,8 +54,8 @@ class StencilOperator:
         """The operator whose owned cells' part is the ``stencil`` of the node box [lo, lo +
         shape) (``Level.weighted_stencil``).  Collective."""
         sums = self.level.owned_rows(lo, shape, stencil, self.rows)  # in place: no copy
-        self.rows[self._centre] = 0.0
-        self.diagonal.setArray(sums - self.rows.sum(axis=0, dtype=np.float64))
+        self.rows[:, self._centre] = 0.0
+        self.diagonal.setArray(sums - self.rows.sum(axis=1, dtype=np.float64).ravel())
         self.mat.assemble()  # a new state: the PCs on it are set up again
 
     def mult(self, x: PETSc.Vec, y: PETSc.Vec) -> None:

@@ -68,23 +68,25 @@ def _weighted_stencil(mass_weight, stiff_weight, wnn, wgg, cell_row, corner_row,
 
 @njit(**_OPTS)
 def stencil_apply(rows, diagonal, x, ghost_shape, start, owned_shape, y):
-    """y[r] = diagonal[r] x[r] + sum_o rows[o, r] x[r + o] for the owned nodes r of a
-    3^d-point operator (the centre entry of ``rows`` is not used).
+    """y[r] = diagonal[r] x[r] + sum_o rows[line, o, i] x[r + o] for the owned nodes r (node
+    i of its line along x) of a 3^d-point operator (the centre entry of ``rows`` is not used).
 
-    ``rows`` (3^d, owned nodes), nodes x fastest, offset o = sum_k (o_k + 1) 3^k; ``x`` the
+    ``rows`` (lines, 3^d, nodes per line), lines in the order (y, z) of the owned nodes, x
+    fastest within a line, offset o = sum_k (o_k + 1) 3^k; ``x`` the
     ghosted array (x fastest) of shape ``ghost_shape`` (gx, gy, gz); ``start`` the owned
     box's first node in it and ``owned_shape`` its size per axis (2D: gz = 1, oz = 1, and 9
     entries).  A neighbour outside the ghosted array lies outside the grid, where the row's
     entry is 0: it is skipped.  Line by line along x, each entry's loop contiguous in
     ``rows``, ``x`` and ``y`` (vectorised); y is accumulated in float64."""
-    ns = rows.shape[0]
+    ns = rows.shape[1]
     gx, gy, gz = ghost_shape[0], ghost_shape[1], ghost_shape[2]
     ox, oy, oz = owned_shape[0], owned_shape[1], owned_shape[2]
     for k in range(oz):
         ck = start[2] + k
         for j in range(oy):
             cj = start[1] + j
-            r0 = ox * (j + oy * k)
+            li = j + oy * k
+            r0 = ox * li
             base = start[0] + gx * (cj + gy * ck)
             line = y[r0:r0 + ox]  # slices: the loops below vectorise (twice as fast)
             xl = x[base:base + ox]
@@ -99,7 +101,7 @@ def stencil_apply(rows, diagonal, x, ghost_shape, start, owned_shape, y):
                 lo = 1 if start[0] + dx < 0 else 0
                 hi = ox - 1 if start[0] + ox - 1 + dx > gx - 1 else ox
                 shift = base + dx + gx * (dy + gy * dz)
-                entry = rows[o, r0:r0 + ox]
+                entry = rows[li, o]
                 xs = x[shift + lo:shift + hi]
                 for i in range(lo, hi):
                     line[i] += entry[i] * xs[i - lo]
