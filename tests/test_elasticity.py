@@ -247,7 +247,7 @@ def test_fold_cells_agree_with_the_corner_rule(dim):
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("amplitude", [0.04, 0.3])
 def test_target_bounds_hold_every_deformed_gauss_point(dim, amplitude):
-    """The box of nodes that target_bounds gives (from Phi at the cell corners) holds the
+    """The box of nodes that target_bounds gives (from Phi at the cells' nodes) holds the
     target cell of every deformed Gauss point in Omega, and is at most a node wider on each
     side than the smallest such box (the larger amplitude moves points out of Omega)."""
     from problems import smooth_displacement
@@ -258,7 +258,8 @@ def test_target_bounds_hold_every_deformed_gauss_point(dim, amplitude):
     u = smooth_displacement(lev, amplitude, seed=4)
     ug = lev.ghosted(u, dof=dim)
     u.destroy()
-    lo, hi = assembly.target_bounds(ug, lev.corner, lev.x0, lev.xq, lev.N, dim, lev.h, lev.n)
+    lo, hi = assembly.target_bounds(ug, lev.ghost_shape, lev.cell_start, lev.cell_shape,
+                                    lev.cell_box()[0], lev.h, lev.n)
     phi = lev.x0[:, None, :] + lev.xq[None] + np.einsum("qc,eck->eqk", lev.N, ug[lev.corner])
     points = phi.reshape(-1, dim)
     points = points[np.all((points >= 0.0) & (points <= 1.0), axis=1)]
@@ -289,8 +290,8 @@ def test_assembled_elastic_energy_and_gradient(dim, name):
         chi = rng.uniform(0.1, 1.0, size=lev.num_ghost)  # omega = chi (delta = 0)
         omega = cell_values(chi, lev.corner, lev.N)
         vn = rng.uniform(0.0, 1.0, size=lev.num_ghost)  # left out: mis = 0
-        lo, hi = assembly.target_bounds(ug, lev.corner, lev.x0, lev.xq, lev.N, dim, lev.h,
-                                        lev.n)
+        lo, hi = assembly.target_bounds(ug, lev.ghost_shape, lev.cell_start, lev.cell_shape,
+                                        lev.cell_box()[0], lev.h, lev.n)
         shape = hi - lo + 1
         vbox = np.ones(int(np.prod(shape)))
         grad = np.zeros((lev.num_ghost, dim, 2))

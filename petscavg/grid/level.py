@@ -57,6 +57,8 @@ class Level:
         self.cell_index = cell_idx
         self.num_cells = cell_idx.shape[0]
         self.cell_shape = tuple(e - s for s, e in cell_ranges)  # x, y, z order
+        # the first node of the cells' box within the ghosted array (x, y, z)
+        self.cell_start = tuple(s - g for (s, _), (g, _) in zip(self.ranges, self.ghost_ranges))
         cs = corners(d)
         gs = np.array([s for s, _ in self.ghost_ranges])
         gstride = np.cumprod([1] + list(self.ghost_shape[:-1]))

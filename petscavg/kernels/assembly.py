@@ -407,21 +407,38 @@ def _gradient_3d(B, q, ul):
 
 
 @njit(**_OPTS)
-def _corner_bounds(u, corner, x0, h, n):
-    """(lo, hi) node indices from the extremes of Phi at the corners of the owned cells."""
+def _node_bounds(u, ghost_shape, start, cells, first, h, n):
+    """(lo, hi) node indices from the extremes of Phi at the nodes of the owned cells' box."""
     dim = u.shape[1]
+    lo = np.full(dim, n, dtype=np.int64)
+    hi = np.full(dim, -1, dtype=np.int64)
+    for k in range(dim):
+        if cells[k] == 0:
+            return lo, hi
+    gx = ghost_shape[0]
+    gy = ghost_shape[1]
+    nz = cells[2] + 1 if dim == 3 else 1
+    sz = start[2] if dim == 3 else 0
+    fz = first[2] if dim == 3 else 0
     cmin = np.full(dim, np.inf)
     cmax = np.full(dim, -np.inf)
     for k in range(dim):  # one axis at a time: the extremes stay in registers
         lo_k, hi_k = np.inf, -np.inf
-        for e in range(corner.shape[0]):
-            for c in range(corner.shape[1]):
-                p = x0[e, k] + ((c >> k) & 1) * h + u[corner[e, c], k]
-                lo_k = _fmin(lo_k, p)
-                hi_k = _fmax(hi_k, p)
+        for kz in range(nz):
+            for jy in range(cells[1] + 1):
+                row = start[0] + gx * (start[1] + jy + gy * (sz + kz))
+                if k == 0:
+                    for i in range(cells[0] + 1):
+                        p = (first[0] + i) * h + u[row + i, 0]
+                        lo_k = _fmin(lo_k, p)
+                        hi_k = _fmax(hi_k, p)
+                else:
+                    x = ((first[1] + jy) if k == 1 else (fz + kz)) * h
+                    for i in range(cells[0] + 1):
+                        p = x + u[row + i, k]
+                        lo_k = _fmin(lo_k, p)
+                        hi_k = _fmax(hi_k, p)
         cmin[k], cmax[k] = lo_k, hi_k
-    lo = np.full(dim, n, dtype=np.int64)
-    hi = np.full(dim, -1, dtype=np.int64)
     invh = 1.0 / h
     for k in range(dim):
         a = _fmax(cmin[k], 0.0)
@@ -437,16 +454,23 @@ def _corner_bounds(u, corner, x0, h, n):
     return lo, hi
 
 
-def target_bounds(u, corner, x0, xq, N, dim, h, n):
+def target_bounds(u, ghost_shape, start, cells, first, h, n):
     """Smallest and largest node index (per direction) that V o Phi may read at the Gauss
     points of the owned cells (hi < lo: none).
 
     Phi is multilinear on a cell, so its value at a Gauss point is a convex combination of
     its values at the cell's corners, and the box of the corners (cut to Omega) holds every
-    deformed point in Omega: one pass over the corners, a fifth of the work of placing the
-    points (measured on a 33^3 level: 2.2 of 37 s of a run went into the points)."""
-    _check(dim, corner, xq, N)
-    return _corner_bounds(u, corner, x0, h, n)
+    deformed point in Omega: one pass over the nodes of the cells' box (``cells`` cells per
+    axis from the node ``first``, natural index, at ``start`` in the ghosted array of shape
+    ``ghost_shape``; x, y, z order), an eighth of a pass over every cell's corners, which took
+    a tenth of an evaluation at 65^3 (35 ns per cell; and placing the points themselves
+    before that, 2.2 of 37 s of a run on a 33^3 level)."""
+    d = u.shape[1]
+    pad = [0] * (3 - d)
+    return _node_bounds(u, np.array(list(ghost_shape) + [1] * (3 - d), dtype=np.int64),
+                        np.array(list(start) + pad, dtype=np.int64),
+                        np.array(list(cells) + pad, dtype=np.int64),
+                        np.array(list(first) + pad, dtype=np.int64), float(h), int(n))
 
 
 # ---------------------------------------------------------------------------------------------

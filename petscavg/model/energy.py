@@ -272,8 +272,8 @@ class LevelProblem:
         lev = self.level
         if self.c1:
             return smooth.bounds_2d(ug, lev.corner, lev.x0, lev.xq, lev.N, lev.h, lev.n)
-        return assembly.target_bounds(ug, lev.corner, lev.x0, lev.xq, lev.N, lev.dim, lev.h,
-                                      lev.n)
+        return assembly.target_bounds(ug, lev.ghost_shape, lev.cell_start, lev.cell_shape,
+                                      lev.cell_box()[0], lev.h, lev.n)
 
     def _box_values(self, i: int, ug: np.ndarray, V: PETSc.Vec):
         lo, hi = self._bounds(ug)
