@@ -62,8 +62,11 @@ class Level:
         cs = corners(d)
         gs = np.array([s for s, _ in self.ghost_ranges])
         gstride = np.cumprod([1] + list(self.ghost_shape[:-1]))
-        rel = cell_idx[:, None, :] + cs[None, :, :] - gs  # (ncell, nc, d)
-        self.corner = np.ascontiguousarray((rel * gstride).sum(axis=2), dtype=np.int64)
+        # each cell's lowest corner plus the corners' fixed offsets (no (ncell, nc, d)
+        # temporaries: at 65^3 they raised the level's set-up to 5 times the table's size)
+        lowest = ((cell_idx - gs) * gstride).sum(axis=1)
+        self.corner = np.ascontiguousarray(lowest[:, None] + (cs * gstride).sum(axis=1),
+                                           dtype=np.int64)
         self.x0 = cell_idx.astype(float) * self.h
 
         # quadrature on the unit cell, scaled to cells of width h
