@@ -38,7 +38,8 @@ So ``-blend auto`` (the default) is on in 3D and off in 2D.
 
 Cost: an application of H_i^-1 (one V-cycle) and a pass over the cells' corners for a step
 whose unit trial folds, and a pass over the changed cells per round.  The check itself is a
-pass over the corners (about 130 ns per cell in 3D, as much as the energy's own corner pass):
+pass over the corners (about 130 ns per cell in 3D when this was measured, 35 since the corners
+are taken in runs of cells, ``kernels/corners.py``):
 on five kidneys at 33^3 it took 8.1 s of the descents' 61 s, and 167 of its 3900 checks
 found a fold.  So a shape whose last ``QUIET`` checks found none is checked again only after
 a trial of its line searches has folded (the energy counts them, ``LevelProblem.folds``):
