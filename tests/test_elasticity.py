@@ -244,6 +244,51 @@ def test_fold_cells_agree_with_the_corner_rule(dim):
     assert 3 in out[:fold_cells(ug, lev.corner, lev.h, barrier, out)]
 
 
+@pytest.mark.parametrize("order", ["sorted", "shuffled"])
+def test_corner_rule_on_any_table_of_cells(order):
+    """The 3D corner rule and fold test take a table's cells in runs along x: on a subset of
+    a level's cells (runs of every length, or none when shuffled) they give the corner rule
+    written with numpy per cell (value, gradient, smallest det) and the folding cells."""
+    from problems import smooth_displacement
+
+    from petscavg.kernels.corners import corner_volume, fold_cells, lowest_det_of
+    from petscavg.kernels.quadrature import corners, q1_basis
+
+    lev = _assembly_level(3)
+    u = smooth_displacement(lev, 0.04, seed=6)
+    ug = lev.ghosted(u, dof=3)
+    u.destroy()
+    rng = np.random.default_rng(7)
+    cells = np.sort(rng.choice(lev.num_cells, lev.num_cells // 2, replace=False))
+    if order == "shuffled":
+        rng.shuffle(cells)
+    table = np.ascontiguousarray(lev.corner[cells])
+    omega = rng.uniform(0.5, 1.0, size=lev.num_ghost)
+    r, s, weight = 2.0, 2.0, 0.7
+    _, dnc = q1_basis(corners(3).astype(float))
+    F = np.eye(3) + np.einsum("eci,ack->eaik", ug[table], dnc / lev.h)
+    det = np.linalg.det(F)
+    assert det.min() > 0  # the reference's gradient below needs no fold
+    gamma = det ** (-s) + s / r * det**r - (r + s) / r
+    slope = s * (det ** (r - 1) - det ** (-s - 1))
+    cof = det[..., None, None] * np.linalg.inv(F).transpose(0, 1, 3, 2)
+    reference = np.zeros_like(ug)
+    dg = (weight * omega[table] * slope)[..., None, None] * cof  # (cell, corner, i, k)
+    np.add.at(reference, table.ravel(), np.einsum("eaik,ack->eci", dg, dnc / lev.h)
+              .reshape(-1, 3))
+    grad = np.zeros_like(ug)
+    value, best = corner_volume(ug, table, lev.h, omega, weight, r, s, True, grad)
+    assert value == pytest.approx(float(np.sum(weight * omega[table] * gamma)), rel=1e-13)
+    assert best == pytest.approx(det.min(), rel=1e-14)
+    assert np.abs(grad - reference).max() <= 1e-12 * np.abs(reference).max()
+    barrier = np.quantile(det.min(axis=1), 0.3)
+    out = np.empty(len(cells), dtype=np.int64)
+    found = out[:fold_cells(ug, table, lev.h, barrier, out)]
+    expected = [k for k in range(len(cells))
+                if not lowest_det_of(ug, table, lev.h, np.array([k])) > barrier]
+    assert len(found) and list(found) == expected
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("amplitude", [0.04, 0.3])
 def test_target_bounds_hold_every_deformed_gauss_point(dim, amplitude):
