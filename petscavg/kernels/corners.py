@@ -25,7 +25,7 @@ import numpy as np
 from numba import njit
 
 _OPTS = dict(cache=True, error_model="numpy")
-RUN = 256  # cells per run at most (the scratch of a run: 90 doubles per cell)
+RUN = 256  # cells per run at most (the scratch of a run: 120 doubles per cell)
 
 
 @njit(**_OPTS)
@@ -93,7 +93,6 @@ def _corner_volume_2d(u, corner, h, omega, weight, r, s, want, grad):
                 grad[ylo, 0] -= gy0
                 grad[ylo, 1] -= gy1
     return total, best
-
 
 
 @njit(**_OPTS)
@@ -174,7 +173,8 @@ def _run_dets(u, base, m, off, inv_h, det, C, want):
 def _corner_volume_3d(u, corner, h, omega, weight, r, s, want, grad):
     """corner_volume in 3D by runs of cells (module docstring).  The cell's gradient is
     summed per corner over its 3 edges (both corners of an edge move its two nodes, with
-    opposite signs) and added to ``grad`` once per node: 24 scattered additions per cell."""
+    opposite signs), then added to ``grad`` along the run's 4 lines of nodes, each node
+    taking its two cells of the run in cell order."""
     ncell = corner.shape[0]
     inv_h = 1.0 / h
     total = 0.0
@@ -253,7 +253,7 @@ def _corner_volume_3d(u, corner, h, omega, weight, r, s, want, grad):
 @njit(**_OPTS)
 def _cell_min_det(u, corner, e, h, F):
     """The smallest det D Phi at the corners of cell e (2^d corners, numbered by their bits
-    (x, y, z)), by the edge differences of :func:`corner_volume`; ``F``: 3 x 3 scratch."""
+    (x, y, z)), by the edge differences of :func:`corner_volume`; ``F``: d x d scratch."""
     d = u.shape[1]
     inv_h = 1.0 / h
     best = np.inf
@@ -274,7 +274,6 @@ def _cell_min_det(u, corner, e, h, F):
         if det < best:
             best = det
     return best
-
 
 
 @njit(**_OPTS)
