@@ -417,6 +417,32 @@ def test_trace_stiffness_is_the_tangent_models_trace_per_component(d):
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize("d, area", [(2, 0.0), (2, 0.5), (3, 0.0), (3, 0.3)])
+def test_model_stencil_is_the_weighted_stencil_of_the_models_weights(d, area):
+    """The renewal's stencil, its weights computed cell by cell inside the loop
+    (``LevelProblem.model_stencil``), is ``Level.weighted_stencil`` of the weights at the
+    Gauss points (``hessian_model`` plus R's shifts) bit for bit: the trace model at a
+    deformation that compresses and stretches cells, and the elastic model at the
+    identity, with and without the area term (its 3D trace is computed point by point)."""
+    from problems import small_problem, smooth_displacement
+
+    problem, lev, _ = small_problem(d, 4, a2=area)
+    u = smooth_displacement(lev, 3.0 * lev.h)
+    shifts = (1.7, 0.013)
+    for i in range(problem.n_shapes):
+        for disp in (u, None):
+            lo, shape, got = problem.model_stencil(i, disp, *shifts)
+            m, s = problem.hessian_model(i, disp)
+            want = lev.weighted_stencil(m + shifts[0], s + shifts[1])
+            assert np.array_equal(lo, want[0]) and np.array_equal(shape, want[1])
+            assert np.array_equal(got, want[2])
+    m, s = problem.hessian_model(0, u)
+    assert np.ptp(s) > 0.5 * np.max(s)  # the deformation moved the stiffness
+    problem.destroy()
+    lev.destroy()
+
+
+@pytest.mark.mpi
 def test_trace_model_update_renews_its_v_cycle():
     """-h0 trace renews its scalar operator in place: after an update the matrix is that of
     a model built afresh at the new stiffness, every coarse level its P^T A P, and the

@@ -252,55 +252,127 @@ def coupled_stencil(ug: np.ndarray, corner: np.ndarray, x0: np.ndarray, xq: np.n
     return stencil
 
 
+@njit(cache=True, forceinline=True)
+def _trace_at(uc, dN, q, material, F, cof, dI2):
+    """tr C(F) of the tangent model at Gauss point q of a cell whose corner displacements
+    are ``uc`` (2^d, d), F = Id + D u (F, cof, dI2: d x d scratch)."""
+    a1, a2, a3, hp, hq, r, s, rc, sc = material
+    nc, d = uc.shape
+    for k in range(d):
+        for i in range(d):
+            acc = 1.0 if k == i else 0.0
+            for a in range(nc):
+                acc += uc[a, k] * dN[q, a, i]
+            F[k, i] = acc
+    if d == 2:
+        cof[0, 0], cof[0, 1], cof[1, 0], cof[1, 1] = F[1, 1], -F[1, 0], -F[0, 1], F[0, 0]
+    else:
+        for k in range(3):
+            k1, k2 = (k + 1) % 3, (k + 2) % 3
+            for i in range(3):
+                j1, j2 = (i + 1) % 3, (i + 2) % 3
+                cof[k, i] = F[k1, j1] * F[k2, j2] - F[k1, j2] * F[k2, j1]
+    i1 = 0.0
+    i2 = 0.0
+    det = 0.0
+    for k in range(d):
+        det += F[0, k] * cof[0, k]
+        for i in range(d):
+            i1 += F[k, i] * F[k, i]
+            i2 += cof[k, i] * cof[k, i]
+    f1, f2 = _slopes(i1 - d, a1, hp)
+    if d == 2 and a2 != 0.0:
+        g1, g2 = _slopes(i1 - d, a2, hq)
+        f1 += g1
+        f2 += g2
+    trace = 2.0 * f1 * d * d + 4.0 * f2 * i1
+    trace += a3 * _gamma_second(max(det, 1e-3), r, s, rc, sc) * i2
+    if d == 3 and a2 != 0.0:
+        g1, g2 = _slopes(i2 - 3.0, a2, hq)
+        trace += 2.0 * g1 * i1 * d * d
+        _di2(F, i1, dI2)
+        norm2 = 0.0
+        for k in range(3):
+            for i in range(3):
+                norm2 += dI2[k, i] * dI2[k, i]
+        trace += g2 * norm2
+    return trace
+
+
+@njit(cache=True, forceinline=True)
+def _trace_points(uc, dN, dNT, material, F, cof, i1, i2, det, out):
+    """out[q] = out[q] tr C(F_q) / d at every Gauss point q of a cell (corner displacements
+    ``uc`` (2^d, d), ``dN`` (points, 2^d, d), ``dNT`` (2^d, d, points)): the numbers of
+    :func:`_trace_at`, each
+    point's operations in its order, the points side by side (F, cof (d, d, points), i1,
+    i2, det (points) scratch)."""
+    a1, a2, a3, hp, hq, r, s, rc, sc = material
+    nc, d = uc.shape
+    nq = out.shape[0]
+    for k in range(d):
+        for i in range(d):
+            for q in range(nq):
+                F[k, i, q] = 1.0 if k == i else 0.0
+            for a in range(nc):
+                w = uc[a, k]
+                for q in range(nq):
+                    F[k, i, q] += w * dNT[a, i, q]
+    if d == 2:
+        for q in range(nq):
+            cof[0, 0, q] = F[1, 1, q]
+            cof[0, 1, q] = -F[1, 0, q]
+            cof[1, 0, q] = -F[0, 1, q]
+            cof[1, 1, q] = F[0, 0, q]
+    else:
+        for k in range(3):
+            k1, k2 = (k + 1) % 3, (k + 2) % 3
+            for i in range(3):
+                j1, j2 = (i + 1) % 3, (i + 2) % 3
+                for q in range(nq):
+                    cof[k, i, q] = F[k1, j1, q] * F[k2, j2, q] - F[k1, j2, q] * F[k2, j1, q]
+    for q in range(nq):
+        i1[q] = 0.0
+        i2[q] = 0.0
+        det[q] = 0.0
+    for k in range(d):
+        for q in range(nq):
+            det[q] += F[0, k, q] * cof[0, k, q]
+        for i in range(d):
+            for q in range(nq):
+                i1[q] += F[k, i, q] * F[k, i, q]
+                i2[q] += cof[k, i, q] * cof[k, i, q]
+    if d == 3 and a2 != 0.0:  # the I2 term: the scalar code, point by point
+        Fq = np.empty((3, 3))
+        cq = np.empty((3, 3))
+        dI2 = np.empty((3, 3))
+        for q in range(nq):
+            out[q] = out[q] * _trace_at(uc, dN, q, material, Fq, cq, dI2) / d
+        return
+    for q in range(nq):
+        f1, f2 = _slopes(i1[q] - d, a1, hp)
+        if d == 2 and a2 != 0.0:
+            g1, g2 = _slopes(i1[q] - d, a2, hq)
+            f1 += g1
+            f2 += g2
+        trace = 2.0 * f1 * d * d + 4.0 * f2 * i1[q]
+        trace += a3 * _gamma_second(max(det[q], 1e-3), r, s, rc, sc) * i2[q]
+        out[q] = out[q] * trace / d
+
+
 @njit(**_OPTS)
 def _trace_stiffness(ug, corner, dN, stiff, material, out):
-    a1, a2, a3, hp, hq, r, s, rc, sc = material
     ncell, nc = corner.shape
     nq, d = dN.shape[0], ug.shape[1]
     F = np.empty((d, d))
     cof = np.empty((d, d))
     dI2 = np.empty((d, d))
+    uc = np.empty((nc, d))
     for e in range(ncell):
+        for a in range(nc):
+            for k in range(d):
+                uc[a, k] = ug[corner[e, a], k]
         for q in range(nq):
-            for k in range(d):
-                for i in range(d):
-                    acc = 1.0 if k == i else 0.0
-                    for a in range(nc):
-                        acc += ug[corner[e, a], k] * dN[q, a, i]
-                    F[k, i] = acc
-            if d == 2:
-                cof[0, 0], cof[0, 1], cof[1, 0], cof[1, 1] = F[1, 1], -F[1, 0], -F[0, 1], F[0, 0]
-            else:
-                for k in range(3):
-                    k1, k2 = (k + 1) % 3, (k + 2) % 3
-                    for i in range(3):
-                        j1, j2 = (i + 1) % 3, (i + 2) % 3
-                        cof[k, i] = F[k1, j1] * F[k2, j2] - F[k1, j2] * F[k2, j1]
-            i1 = 0.0
-            i2 = 0.0
-            det = 0.0
-            for k in range(d):
-                det += F[0, k] * cof[0, k]
-                for i in range(d):
-                    i1 += F[k, i] * F[k, i]
-                    i2 += cof[k, i] * cof[k, i]
-            f1, f2 = _slopes(i1 - d, a1, hp)
-            if d == 2 and a2 != 0.0:
-                g1, g2 = _slopes(i1 - d, a2, hq)
-                f1 += g1
-                f2 += g2
-            trace = 2.0 * f1 * d * d + 4.0 * f2 * i1
-            trace += a3 * _gamma_second(max(det, 1e-3), r, s, rc, sc) * i2
-            if d == 3 and a2 != 0.0:
-                g1, g2 = _slopes(i2 - 3.0, a2, hq)
-                trace += 2.0 * g1 * i1 * d * d
-                _di2(F, i1, dI2)
-                norm2 = 0.0
-                for k in range(3):
-                    for i in range(3):
-                        norm2 += dI2[k, i] * dI2[k, i]
-                trace += g2 * norm2
-            out[e, q] = stiff[e, q] * trace / d
+            out[e, q] = stiff[e, q] * _trace_at(uc, dN, q, material, F, cof, dI2) / d
 
 
 def trace_stiffness(ug: np.ndarray, corner: np.ndarray, dN: np.ndarray, stiff: np.ndarray,
@@ -318,3 +390,104 @@ def trace_stiffness(ug: np.ndarray, corner: np.ndarray, dN: np.ndarray, stiff: n
                      np.ascontiguousarray(np.broadcast_to(stiff, out.shape), dtype=float),
                      material, out)
     return out
+
+
+@njit(**_OPTS)
+def _model_stencil(ug, trace, v_nodes, chi_nodes, corner, NT, dN, dNT, wnn, wgg, gn_coef,
+                   stiff_coef, delta, mass_shift, stiff_shift, material, cell_row,
+                   corner_row, offset, stencil):
+    """Each sum over a cell's corners runs in the order of ``fem.cell_values`` and
+    ``fem.gradient_norm2``, as a loop over the corners outside one over the Gauss points
+    (``NT`` (corners, points), ``dNT`` (corners, d, points)); the element matrix is summed
+    over the points in their order, each point added to all (2^d)^2 entries at once."""
+    ncell, nc = corner.shape
+    nq, d = dN.shape[0], dN.shape[2]
+    F = np.empty((d, d, nq))
+    cof = np.empty((d, d, nq))
+    i1 = np.empty(nq)
+    i2 = np.empty(nq)
+    det = np.empty(nq)
+    uc = np.zeros((nc, d))
+    vq = np.empty(nq)
+    chq = np.empty(nq)
+    grad = np.empty((d, nq))
+    m = np.empty(nq)
+    s = np.empty(nq)
+    acc = np.empty(nc * nc)
+    outside = 1.0 - delta
+    for e in range(ncell):
+        for q in range(nq):
+            vq[q] = 0.0
+            chq[q] = 0.0
+        for k in range(d):
+            for q in range(nq):
+                grad[k, q] = 0.0
+        for a in range(nc):
+            node = corner[e, a]
+            va_ = v_nodes[node]
+            ca_ = chi_nodes[node]
+            for q in range(nq):
+                vq[q] += NT[a, q] * va_
+            for q in range(nq):
+                chq[q] += NT[a, q] * ca_
+            for k in range(d):
+                for q in range(nq):
+                    grad[k, q] += va_ * dNT[a, k, q]
+            if trace:
+                for k in range(d):
+                    uc[a, k] = ug[node, k]
+        for q in range(nq):
+            g2 = 0.0
+            for k in range(d):
+                g2 += grad[k, q] * grad[k, q]
+            va = (1.0 - vq[q]) * (1.0 - vq[q])
+            vb = vq[q] * vq[q]
+            m[q] = gn_coef * (va + vb) * g2 + mass_shift
+            s[q] = stiff_coef * (outside * chq[q] + delta)
+        if trace:
+            _trace_points(uc, dN, dNT, material, F, cof, i1, i2, det, s)
+        for q in range(nq):
+            s[q] += stiff_shift
+        for ab in range(nc * nc):
+            acc[ab] = 0.0
+        for q in range(nq):
+            mq, sq = m[q], s[q]
+            for ab in range(nc * nc):
+                acc[ab] += mq * wnn[q, ab] + sq * wgg[q, ab]
+        base = cell_row[e]
+        for a in range(nc):
+            row = base + corner_row[a]
+            for b in range(nc):
+                stencil[row, offset[a, b]] += acc[a * nc + b]
+
+
+def model_stencil(ug, v_nodes: np.ndarray, chi_nodes: np.ndarray, corner: np.ndarray,
+                  N: np.ndarray, dN: np.ndarray, wq: np.ndarray, gn_coef: float,
+                  stiff_coef: float, delta: float, mass_shift: float, stiff_shift: float,
+                  params, cell_index: np.ndarray, lo: np.ndarray,
+                  shape: np.ndarray) -> np.ndarray:
+    """Stencil (prod(shape), 3^d) of M[m] + K[s] over the owned cells, the weights computed
+    per Gauss point inside the loop over the cells (no (ncell, nq) arrays), the same
+    numbers bit for bit as ``fem.weighted_stencil`` of the weights
+    m = gn_coef ((1 - v)^2 + v^2) |grad v|^2 + mass_shift and
+    s = stiff_coef ((1 - delta) chi + delta) [tr C(F) / d] + stiff_shift, v and chi
+    interpolated from the ghosted nodal fields ``v_nodes`` and ``chi_nodes``; the factor
+    tr C(F) / d of :func:`trace_stiffness` only with a displacement ``ug`` (ghosted,
+    (nodes, d); None: without it)."""
+    dim = cell_index.shape[1]
+    cell_row, corner_row, offset = stencil_layout(cell_index, lo, shape)
+    a1, a2, a3, p, q, r, s = map(float, params)
+    material = (a1, a2, a3, 0.5 * p, 0.5 * q, r, s, exponent_code(r), exponent_code(s))
+    nq, nc = N.shape
+    wnn = np.einsum("q,qa,qb->qab", wq, N, N).reshape(nq, nc * nc)
+    wgg = np.einsum("q,qak,qbk->qab", wq, dN, dN).reshape(nq, nc * nc)
+    stencil = np.zeros((int(np.prod(shape)), 3**dim))
+    trace = ug is not None
+    u = (np.ascontiguousarray(ug, dtype=float) if trace else np.zeros((1, dim)))
+    NT = np.ascontiguousarray(N.T)
+    dNT = np.ascontiguousarray(dN.transpose(1, 2, 0))
+    _model_stencil(u, trace, v_nodes, chi_nodes, corner, NT, dN, dNT, np.ascontiguousarray(wnn),
+                   np.ascontiguousarray(wgg), float(gn_coef), float(stiff_coef), float(delta),
+                   float(mass_shift), float(stiff_shift), material, cell_row, corner_row,
+                   offset, stencil)
+    return stencil

@@ -63,6 +63,7 @@ doubled when TAO accepted the full first step and set to the accepted one otherw
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -185,10 +186,11 @@ def initial_hessian(problem: LevelProblem, i: int, sigma: float, kind: str, scal
         return CoupledModel(lev, sigma, problem.hessian_tensor_model(i), scale=scale)
     if kind == "tangent":  # DeformationSolver puts in the model at each descent's start
         return TangentModel(lev, sigma, problem.hessian_model(i)[1], scale=scale)
+    # the model's stencil computed cell by cell (LevelProblem.model_stencil)
+    model = functools.partial(problem.model_stencil, i, None)
     if kind == "trace":  # ... and the stiffness at the current deformation
-        return RieszMap(lev, sigma, scale=scale, model=problem.hessian_model(i),
-                        damping=SAFE_DAMPING)
-    return RieszMap(lev, sigma, scale=scale, model=problem.hessian_model(i))
+        return RieszMap(lev, sigma, scale=scale, model=model, damping=SAFE_DAMPING)
+    return RieszMap(lev, sigma, scale=scale, model=model)
 
 
 class DeformationSolver:
@@ -232,7 +234,8 @@ class DeformationSolver:
         # checkpoint renews it where the uninterrupted run did)
         self.renew_every = renew if h0 in ("tangent", "trace") else 0
         self._renewed_model = (self.problem.tangent_stencil if h0 == "tangent" else
-                               lambda i, u, V: self.problem.hessian_model(i, u))
+                               lambda i, u, V: functools.partial(
+                                   self.problem.model_stencil, i, u))
         self._stale = [True] * problem.n_shapes
         if h0 != "metric":
             self.h0 = [initial_hessian(problem, i, riesz.sigma, h0, h0_scale)

@@ -48,8 +48,8 @@ class RieszMap:
         # the level's scratch matrix (grid/stencil.py)
         self.operator = StencilOperator(level)
         self.scalar = self.operator.mat
-        scratch = self._assemble((1.0, 0.5 * sigma**2) if model is None else
-                                 self._weights(model))
+        scratch = self._assemble(self.level.weighted_stencil(1.0, 0.5 * sigma**2)
+                                 if model is None else self._stencil(model))
         try:
             self.ksp = _vcycle(self.prefix, self.scalar, level, level.level - coarsest + 1,
                                damping=damping or DAMPING, galerkin=scratch)
@@ -88,25 +88,35 @@ class RieszMap:
             return np.add(m, self.scale, out=m), np.add(s, shift, out=s)
         return self.scale + m, shift + s
 
-    def _assemble(self, weights: tuple) -> PETSc.Mat:
-        """M[m] + K[s] into the operator's rows and the level's scratch matrix (returned, for
-        the coarse levels).  Collective."""
-        lo, shape, stencil = self.level.weighted_stencil(*weights)
-        self.operator.set_rows(lo, shape, stencil)
+    def _stencil(self, model, consume: bool = False) -> tuple:
+        """(lo, shape, stencil) of :meth:`_weights`, the model given as its weights at the
+        Gauss points or as a function of the shifts (mass, stiffness) to add to them that
+        returns the stencil itself (``LevelProblem.model_stencil``)."""
+        if callable(model):
+            return model(self.scale, self.scale * 0.5 * self.sigma**2)
+        weights = self._weights(model, consume)
+        del model
+        return self.level.weighted_stencil(*weights)
+
+    def _assemble(self, stencil: tuple) -> PETSc.Mat:
+        """The stencil (lo, shape, values) into the operator's rows and the level's scratch
+        matrix (returned, for the coarse levels).  Collective."""
+        self.operator.set_rows(*stencil)
         scratch = self.level.scratch_matrix()
         scratch.zeroEntries()
-        self.level.add_stencil(scratch, lo, shape, stencil)
+        self.level.add_stencil(scratch, *stencil)
         scratch.assemble()
         return scratch
 
-    def update(self, model: tuple, consume: bool = False) -> None:
-        """scale R + M[m] + K[s] with a new model (m, s), and the V-cycle's coarse levels
-        from it (set up again on the next solve); ``consume``: the model's arrays are
-        overwritten and let go of before the Galerkin products.  Collective."""
-        weights = self._weights(model, consume)
+    def update(self, model, consume: bool = False) -> None:
+        """scale R + M[m] + K[s] with a new model (m, s) (or the function of
+        :meth:`_stencil`), and the V-cycle's coarse levels from it (set up again on the next
+        solve); ``consume``: the model's arrays are overwritten and let go of before the
+        Galerkin products.  Collective."""
+        stencil = self._stencil(model, consume)
         del model
-        scratch = self._assemble(weights)
-        del weights
+        scratch = self._assemble(stencil)
+        del stencil
         self.ksp.setOperators(self.scalar)
         galerkin_levels(self.ksp.getPC(), scratch, update=True)
 
