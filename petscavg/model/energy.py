@@ -185,7 +185,8 @@ class LevelProblem:
         2 gamma / (n eps) (va + vb) |grad v_i|^2 (grad v o Phi_i is close to grad v_i where
         the shapes match).  With ``u`` the stiffness is at the deformation x + u, lambda_i
         omega_i tr C(D Phi) / d with C the tangent model's (``trace_stiffness``), which is c
-        at the identity.  Collective then."""
+        at the identity.  Collective then.  The renewals take :meth:`model_stencil`, the
+        same numbers without these arrays (this is its reference in the tests)."""
         w, stiff = self._hessian_weights(i, modulus=u is None)
         lev = self.level
         if u is not None:
