@@ -303,12 +303,19 @@ def _trace_at(uc, dN, q, material, F, cof, dI2):
 def _trace_points(uc, dN, dNT, material, F, cof, i1, i2, det, out):
     """out[q] = out[q] tr C(F_q) / d at every Gauss point q of a cell (corner displacements
     ``uc`` (2^d, d), ``dN`` (points, 2^d, d), ``dNT`` (2^d, d, points)): the numbers of
-    :func:`_trace_at`, each
-    point's operations in its order, the points side by side (F, cof (d, d, points), i1,
-    i2, det (points) scratch)."""
+    :func:`_trace_at`, each point's operations in its order, the points side by side (F,
+    cof (d, d, points), i1, i2, det (points) scratch); with the 3D area term (a2 != 0) the
+    points one after the other."""
     a1, a2, a3, hp, hq, r, s, rc, sc = material
     nc, d = uc.shape
     nq = out.shape[0]
+    if d == 3 and a2 != 0.0:
+        Fq = np.empty((3, 3))
+        cq = np.empty((3, 3))
+        dI2 = np.empty((3, 3))
+        for q in range(nq):
+            out[q] = out[q] * _trace_at(uc, dN, q, material, Fq, cq, dI2) / d
+        return
     for k in range(d):
         for i in range(d):
             for q in range(nq):
@@ -341,13 +348,6 @@ def _trace_points(uc, dN, dNT, material, F, cof, i1, i2, det, out):
             for q in range(nq):
                 i1[q] += F[k, i, q] * F[k, i, q]
                 i2[q] += cof[k, i, q] * cof[k, i, q]
-    if d == 3 and a2 != 0.0:  # the I2 term: the scalar code, point by point
-        Fq = np.empty((3, 3))
-        cq = np.empty((3, 3))
-        dI2 = np.empty((3, 3))
-        for q in range(nq):
-            out[q] = out[q] * _trace_at(uc, dN, q, material, Fq, cq, dI2) / d
-        return
     for q in range(nq):
         f1, f2 = _slopes(i1[q] - d, a1, hp)
         if d == 2 and a2 != 0.0:
