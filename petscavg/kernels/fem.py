@@ -149,6 +149,12 @@ def stencil_layout(cell_index: np.ndarray, lo: np.ndarray, shape: np.ndarray) ->
             np.ascontiguousarray(offset))
 
 
+def point_element_matrices(wq: np.ndarray, N: np.ndarray, dN: np.ndarray) -> tuple:
+    """Each Gauss point's part of the element mass and stiffness matrices,
+    w_q N_qa N_qb and w_q dN_qa . dN_qb: (nq, 2^d, 2^d) each."""
+    return (np.einsum("q,qa,qb->qab", wq, N, N), np.einsum("q,qak,qbk->qab", wq, dN, dN))
+
+
 def weighted_stencil(mass_weight: np.ndarray, stiff_weight: np.ndarray, wq: np.ndarray,
                      N: np.ndarray, dN: np.ndarray, cell_index: np.ndarray, lo: np.ndarray,
                      shape: np.ndarray) -> np.ndarray:
@@ -163,8 +169,7 @@ def weighted_stencil(mass_weight: np.ndarray, stiff_weight: np.ndarray, wq: np.n
     mass_weight = np.ascontiguousarray(np.broadcast_to(mass_weight, (ncell, nq)), dtype=float)
     stiff_weight = np.ascontiguousarray(np.broadcast_to(stiff_weight, (ncell, nq)), dtype=float)
     cell_row, corner_row, offset = stencil_layout(cell_index, lo, shape)
-    wnn = np.einsum("q,qa,qb->qab", wq, N, N)
-    wgg = np.einsum("q,qak,qbk->qab", wq, dN, dN)
+    wnn, wgg = point_element_matrices(wq, N, dN)
     stencil = np.zeros((int(np.prod(shape)), 3**dim))
     _weighted_stencil(mass_weight, stiff_weight, wnn, wgg, cell_row, corner_row, offset,
                       stencil)

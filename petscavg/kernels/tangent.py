@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit
 
 from .elasticity import _ipow, exponent_code
-from .fem import stencil_layout
+from .fem import point_element_matrices, stencil_layout
 
 _OPTS = dict(cache=True, error_model="numpy")
 
@@ -253,10 +253,24 @@ def coupled_stencil(ug: np.ndarray, corner: np.ndarray, x0: np.ndarray, xq: np.n
 
 
 @njit(cache=True, forceinline=True)
+def _trace_of(i1, i2, det, d, material):
+    """tr C of the tangent model from F's invariants |F|^2, |cof F|^2 and det, without the
+    3D area term (which needs F itself, :func:`_trace_at`)."""
+    a1, a2, a3, hp, hq, r, s, rc, sc = material
+    f1, f2 = _slopes(i1 - d, a1, hp)
+    if d == 2 and a2 != 0.0:
+        g1, g2 = _slopes(i1 - d, a2, hq)
+        f1 += g1
+        f2 += g2
+    trace = 2.0 * f1 * d * d + 4.0 * f2 * i1
+    return trace + a3 * _gamma_second(max(det, 1e-3), r, s, rc, sc) * i2
+
+
+@njit(cache=True, forceinline=True)
 def _trace_at(uc, dN, q, material, F, cof, dI2):
     """tr C(F) of the tangent model at Gauss point q of a cell whose corner displacements
     are ``uc`` (2^d, d), F = Id + D u (F, cof, dI2: d x d scratch)."""
-    a1, a2, a3, hp, hq, r, s, rc, sc = material
+    a2, hq = material[1], material[4]
     nc, d = uc.shape
     for k in range(d):
         for i in range(d):
@@ -280,13 +294,7 @@ def _trace_at(uc, dN, q, material, F, cof, dI2):
         for i in range(d):
             i1 += F[k, i] * F[k, i]
             i2 += cof[k, i] * cof[k, i]
-    f1, f2 = _slopes(i1 - d, a1, hp)
-    if d == 2 and a2 != 0.0:
-        g1, g2 = _slopes(i1 - d, a2, hq)
-        f1 += g1
-        f2 += g2
-    trace = 2.0 * f1 * d * d + 4.0 * f2 * i1
-    trace += a3 * _gamma_second(max(det, 1e-3), r, s, rc, sc) * i2
+    trace = _trace_of(i1, i2, det, d, material)
     if d == 3 and a2 != 0.0:
         g1, g2 = _slopes(i2 - 3.0, a2, hq)
         trace += 2.0 * g1 * i1 * d * d
@@ -306,7 +314,7 @@ def _trace_points(uc, dN, dNT, material, F, cof, i1, i2, det, out):
     :func:`_trace_at`, each point's operations in its order, the points side by side (F,
     cof (d, d, points), i1, i2, det (points) scratch); with the 3D area term (a2 != 0) the
     points one after the other."""
-    a1, a2, a3, hp, hq, r, s, rc, sc = material
+    a2 = material[1]
     nc, d = uc.shape
     nq = out.shape[0]
     if d == 3 and a2 != 0.0:
@@ -349,14 +357,7 @@ def _trace_points(uc, dN, dNT, material, F, cof, i1, i2, det, out):
                 i1[q] += F[k, i, q] * F[k, i, q]
                 i2[q] += cof[k, i, q] * cof[k, i, q]
     for q in range(nq):
-        f1, f2 = _slopes(i1[q] - d, a1, hp)
-        if d == 2 and a2 != 0.0:
-            g1, g2 = _slopes(i1[q] - d, a2, hq)
-            f1 += g1
-            f2 += g2
-        trace = 2.0 * f1 * d * d + 4.0 * f2 * i1[q]
-        trace += a3 * _gamma_second(max(det[q], 1e-3), r, s, rc, sc) * i2[q]
-        out[q] = out[q] * trace / d
+        out[q] = out[q] * _trace_of(i1[q], i2[q], det[q], d, material) / d
 
 
 @njit(**_OPTS)
@@ -479,8 +480,7 @@ def model_stencil(ug, v_nodes: np.ndarray, chi_nodes: np.ndarray, corner: np.nda
     a1, a2, a3, p, q, r, s = map(float, params)
     material = (a1, a2, a3, 0.5 * p, 0.5 * q, r, s, exponent_code(r), exponent_code(s))
     nq, nc = N.shape
-    wnn = np.einsum("q,qa,qb->qab", wq, N, N).reshape(nq, nc * nc)
-    wgg = np.einsum("q,qak,qbk->qab", wq, dN, dN).reshape(nq, nc * nc)
+    wnn, wgg = (w.reshape(nq, nc * nc) for w in point_element_matrices(wq, N, dN))
     stencil = np.zeros((int(np.prod(shape)), 3**dim))
     trace = ug is not None
     u = (np.ascontiguousarray(ug, dtype=float) if trace else np.zeros((1, dim)))
