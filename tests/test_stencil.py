@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from petsc4py import PETSc
-from problems import small_problem, smooth_displacement, smooth_scalar
+from problems import relative_difference, small_problem, smooth_displacement, smooth_scalar
 
 from petscavg.grid.level import create_hierarchy
 from petscavg.grid.stencil import StencilOperator
@@ -93,6 +93,49 @@ def test_length_and_v_system_without_a_length_matrix(dim, level):
     A.axpy(-1.0, L)
     assert A.norm(PETSc.NormType.FROBENIUS) <= 1e-12 * L.norm(PETSc.NormType.FROBENIUS)
     for obj in [L, V, LV, m1, b] + us:
+        obj.destroy()
+    problem.destroy()
+    lev.destroy()
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim", [2, 3])
+def test_v_system_rows_are_the_assembled_matrix(dim):
+    """The v-system held as the rows of the owned nodes (``create_vsystem(rows=True)``, set by
+    one scatter from a box that reaches beyond the ghosts: displacements of up to 6 cells) is the
+    assembled matrix to rounding, and its boundary elimination is MatZeroRowsColumns's (the
+    operator and the right-hand side)."""
+    level = 5 if dim == 2 else 4
+    problem, lev, params = small_problem(dim, level, gamma=3.0, mu=0.7)
+    us = [smooth_displacement(lev, 6 * lev.h, seed=s) for s in range(problem.n_shapes)]
+    A, b = problem.create_vsystem()
+    problem.vsystem(us, A, b)
+    rows, c = problem.create_vsystem(rows=True)
+    problem.vsystem(us, rows, c)
+    assert isinstance(rows, StencilOperator)
+    assert c.equal(b)
+    ours = rows.assembled()
+    assert relative_difference(ours, A) <= 1e-15
+    x, y, z = smooth_scalar(lev, 3), b.duplicate(), b.duplicate()
+    A.mult(x, y)
+    rows.mult(x, z)
+    z.axpy(-1.0, y)
+    assert z.norm() <= 1e-14 * y.norm()
+    # V = 1 on the boundary, as the v-step imposes it
+    nodes = lev.box_nodes(*lev.owned_box())
+    start = A.getOwnershipRange()[0]
+    boundary = (start + np.flatnonzero(np.any((nodes == 0) | (nodes == lev.n - 1), axis=1))
+                ).astype(PETSc.IntType)
+    assert PETSc.COMM_WORLD.tompi4py().allreduce(boundary.size) > 0
+    ones = b.duplicate()
+    ones.set(1.0)
+    A.zeroRowsColumns(boundary, diag=1.0, x=ones, b=b)
+    rows.eliminate_boundary(c)
+    c.axpy(-1.0, b)
+    assert c.norm() <= 1e-14 * b.norm()
+    eliminated = rows.assembled()
+    assert relative_difference(eliminated, A) <= 1e-15
+    for obj in [A, b, c, x, y, z, ones, ours, eliminated, rows] + us:
         obj.destroy()
     problem.destroy()
     lev.destroy()

@@ -18,6 +18,11 @@ were stored entry by entry over all nodes; 18 against 19 at 129^3, where the lin
 longer); as a MATPYTHON it has ``mult`` and ``getDiagonal`` (the V-cycles' Jacobi
 smoothers), and each ``set_rows`` raises the matrix's state so that the preconditioners
 built on it are set up again.
+
+The phase-field system is one in double precision (``dtype=float``, 216 bytes per node in 3D
+against 330): its rows are set by :meth:`StencilOperator.set_box` from a stencil over any
+box (the targets of a rank's deformed cells reach beyond its ghosts), its boundary rows and
+columns eliminated by :meth:`StencilOperator.eliminate_boundary` as MatZeroRowsColumns does.
 """
 
 from __future__ import annotations
@@ -27,12 +32,13 @@ from petsc4py import PETSc
 
 from ..kernels.fem import stencil_apply
 from .level import Level
+from .numbering import stencil_offsets
 
 
 class StencilOperator:
     """y = A x for a scalar operator of ``level`` given by :meth:`set_rows`.  Collective."""
 
-    def __init__(self, level: Level):
+    def __init__(self, level: Level, dtype=np.float32):
         self.level = level
         d = level.dim
         self._centre = (3**d - 1) // 2
@@ -43,8 +49,8 @@ class StencilOperator:
         self._owned = np.array(list(level.owned_shape) + [1] * (3 - d), dtype=np.int64)
         self._x = level.da.createLocalVec()
         self.diagonal = level.da.createGlobalVec()
-        lines = int(np.prod(self._owned[1:]))
-        self.rows = np.zeros((lines, 3**d, self._owned[0]), dtype=np.float32)
+        self._lines = (int(np.prod(self._owned[1:])), 3**d, int(self._owned[0]))
+        self.rows = np.zeros(self._lines, dtype=dtype)
         n = self.diagonal.getLocalSize()
         self.mat = PETSc.Mat().createPython(((n, None), (n, None)), _Context(self),
                                             comm=level.comm)
@@ -57,6 +63,86 @@ class StencilOperator:
         self.rows[:, self._centre] = 0.0
         self.diagonal.setArray(sums - self.rows.sum(axis=1, dtype=np.float64).ravel())
         self.mat.assemble()  # a new state: the PCs on it are set up again
+
+    def set_box(self, lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray) -> None:
+        """The operator whose rank's part is the ``stencil`` (box nodes, 3^d) of any node box
+        [lo, lo + shape), also one that reaches beyond the ghosts (the v-system's: the
+        targets Phi_i(x_q) of a rank's cells lie anywhere): the ranks' parts added by one
+        scatter of the box's rows (block size 3^d) onto their owners, the diagonal the
+        centre entries as they are (no rounding unless the rows are of single precision).
+        Collective."""
+        lev = self.level
+        ns = self.rows.shape[1]
+        index = lev.box_index(lo, shape).ravel()
+        inside = np.flatnonzero(index >= 0)
+        nodes = self.diagonal.getLocalSize()
+        owned = np.zeros((nodes, ns))
+        source = PETSc.Vec().createWithArray(np.ascontiguousarray(stencil, dtype=float).ravel(),
+                                             bsize=ns, comm=PETSc.COMM_SELF)
+        target = PETSc.Vec().createWithArray(owned.ravel(), size=(nodes * ns, PETSc.DECIDE),
+                                             bsize=ns, comm=lev.comm)
+        sources = PETSc.IS().createBlock(ns, inside.astype(PETSc.IntType), comm=PETSc.COMM_SELF)
+        targets = PETSc.IS().createBlock(ns, index[inside].astype(PETSc.IntType),
+                                         comm=PETSc.COMM_SELF)
+        del index, inside
+        scatter = PETSc.Scatter().create(source, sources, target, targets)
+        scatter.scatter(source, target, addv=PETSc.InsertMode.ADD_VALUES,
+                        mode=PETSc.Scatter.Mode.FORWARD)
+        for obj in (scatter, sources, targets, source, target):
+            obj.destroy()
+        self.diagonal.setArray(owned[:, self._centre])
+        lines, _, nx = self._lines
+        self.rows[...] = owned.reshape(lines, nx, ns).transpose(0, 2, 1)
+        del owned
+        self.rows[:, self._centre] = 0.0
+        self.mat.assemble()
+
+    def eliminate_boundary(self, b: PETSc.Vec, value: float = 1.0) -> None:
+        """Impose ``value`` on the grid's boundary nodes as ``MatZeroRowsColumns`` does
+        (diagonal 1): each other row's entries towards them moved to ``b``, their rows and
+        columns 0, their diagonal 1 and their b the value.  Collective (the state)."""
+        lev = self.level
+        d = lev.dim
+        n = lev.n
+        lines, ns, nx = self._lines
+        owned = [np.arange(s, e) for s, e in lev.ranges]
+        axes = [owned[k].reshape([-1 if j == k else 1 for j in reversed(range(d))])
+                for k in range(d)]  # (z, y, x) broadcasting, x last
+
+        def on_boundary(shift):
+            mask = np.zeros(tuple(len(a) for a in reversed(owned)), dtype=bool)
+            for k in range(d):
+                c = axes[k] + shift[k]
+                mask |= (c == 0) | (c == n - 1)
+            return mask.reshape(lines, nx)
+
+        row = on_boundary([0] * d)
+        with b as rhs:
+            rhs = rhs.reshape(lines, nx)
+            for o, offset in enumerate(stencil_offsets(d)):
+                if o == self._centre:
+                    continue
+                towards = on_boundary(offset) & ~row
+                entry = self.rows[:, o]
+                rhs[towards] -= value * entry[towards]
+                entry[towards | row] = 0.0
+            rhs[row] = value
+        with self.diagonal as diag:
+            diag.reshape(lines, nx)[row] = 1.0
+        self.mat.assemble()
+
+    def assembled(self) -> PETSc.Mat:
+        """The operator as an assembled matrix of the level (for tests and preconditioners
+        that need the entries).  Collective."""
+        lev = self.level
+        lo, shape = lev.owned_box()
+        ns = self.rows.shape[1]
+        stencil = self.rows.transpose(0, 2, 1).reshape(-1, ns).astype(float)
+        stencil[:, self._centre] = self.diagonal.getArray(readonly=True)
+        mat = lev.da.createMat()
+        lev.add_stencil(mat, lo, shape, stencil)
+        mat.assemble()
+        return mat
 
     def mult(self, x: PETSc.Vec, y: PETSc.Vec) -> None:
         """y = A x.  Collective."""

@@ -25,6 +25,7 @@ from petsc4py import PETSc
 
 from .composition import BoxGather
 from ..grid.level import Level
+from ..grid.stencil import StencilOperator
 from .hessians import HessianModels
 from ..errors import UserError
 from ..kernels import assembly, smooth
@@ -336,9 +337,15 @@ class LevelProblem(HessianModels):
 
     # -----------------------------------------------------------------------------------------
 
-    def create_vsystem(self) -> tuple[PETSc.Mat, PETSc.Vec]:
-        """:meth:`vsystem`'s matrix (the level's scratch matrix, filled anew at each call; with
-        the C1 composition one of stencil width 2) and right-hand side.  Collective."""
+    def create_vsystem(self, rows: bool = False) -> tuple:
+        """:meth:`vsystem`'s operator, filled anew at each call, and right-hand side.  The
+        operator is the level's scratch matrix, with the C1 composition one of stencil width
+        2, or with ``rows`` (except C1) a ``grid.stencil.StencilOperator`` of double
+        precision: the rows of the owned nodes, no matrix (set from the stencil by one
+        scatter, where inserting the 3^d entries of each node into a matrix cost more than
+        the kernels).  Collective."""
+        if rows and not self.c1:
+            return StencilOperator(self.level, dtype=float), self.level.da.createGlobalVec()
         if self.c1:
             wide = self.level.da.duplicate(stencil_width=2)
             A = wide.createMat()
@@ -358,7 +365,9 @@ class LevelProblem(HessianModels):
         """
         lev = self.level
         d = lev.dim
-        A.zeroEntries()  # mu (eps K + M / 4 eps): with C1 the length matrix, else the stencil
+        matrix = isinstance(A, PETSc.Mat)
+        if matrix:
+            A.zeroEntries()  # mu (eps K + M / 4 eps): with C1 the length matrix, else below
         if self.c1:
             A.axpy(self.params.mu, self.length_matrix,
                    structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
@@ -391,10 +400,15 @@ class LevelProblem(HessianModels):
                                              self.v_nodes[i], lo, shape, d, lev.h, lev.n,
                                              scale, stencil, rhs)
             del ghosted
-            lev.add_stencil(A, lo, shape, stencil, radius=radius)
+            if matrix:
+                lev.add_stencil(A, lo, shape, stencil, radius=radius)
+            else:
+                A.set_box(lo, shape, stencil)
+            del stencil
             rows = lev.box_index(lo, shape).ravel().astype(PETSc.IntType)
             b.setValues(rows, rhs, addv=PETSc.InsertMode.ADD_VALUES)
-        A.assemble()
+        if matrix:
+            A.assemble()
         b.assemble()
         b.axpy(self.params.mu / (4.0 * self.eps), self._m1)
 

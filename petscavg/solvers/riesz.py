@@ -5,7 +5,8 @@ R = M + sigma^2/2 K on each displacement component.  The Riesz map turns the der
 vector) into the gradient (a displacement): solve R g = dE.  KSP prefix ``riesz_``; by default a
 single multigrid V-cycle (the paper: enough) with PCMG and Galerkin coarse operators on the
 level's DMDA hierarchy (its interpolations, shared by every V-cycle on the level; the
-coarse operators computed here, :func:`galerkin_levels`).  The finest operator of the scalar
+coarse operators computed here, from the stencils, :func:`stencil_levels`, or from a
+matrix, :func:`galerkin_levels`).  The finest operator of the scalar
 V-cycles (R and the scalar models of -h0 elastic and trace) is not a matrix but a
 ``grid.stencil.StencilOperator``: preconditioners that need the matrix's entries (SOR, ILU,
 GAMG) cannot be asked for on their finest level (``-riesz_mg_levels_pc_type``), Jacobi and
@@ -20,6 +21,7 @@ from petsc4py import PETSc
 from ..errors import UserError
 from ..grid.level import Level
 from ..grid.stencil import StencilOperator
+from ..kernels.galerkin import galerkin_stencil
 from .checks import check_ksp, set_up
 from .defaults import solver_defaults
 
@@ -32,9 +34,8 @@ class RieszMap:
     d times fewer nonzeros than the coupled dof-d operator and d times less work per V-cycle.
     The finest level is held as the rows of the owned nodes (``grid.stencil``: 116 bytes
     per node in 3D against about 330 for an assembled matrix); the coarser levels are
-    Galerkin's, computed from the level's one scratch matrix, which every RieszMap of the
-    level shares (at set-up and at each ``update``) and the phase-field system fills anew
-    at each v-step (``Level.scratch_matrix``).
+    Galerkin's, computed from the fine stencil of the rank's cells (``kernels.galerkin``,
+    :func:`stencil_levels`) at set-up and at each ``update``: no fine matrix.
     """
 
     prefix = "riesz_"
@@ -48,11 +49,12 @@ class RieszMap:
         # the level's scratch matrix (grid/stencil.py)
         self.operator = StencilOperator(level)
         self.scalar = self.operator.mat
-        scratch = self._assemble(self.level.weighted_stencil(1.0, 0.5 * sigma**2)
-                                 if model is None else self._stencil(model))
+        stencil = (self.level.weighted_stencil(1.0, 0.5 * sigma**2) if model is None
+                   else self._stencil(model))
+        self.operator.set_rows(*stencil)
         try:
             self.ksp = _vcycle(self.prefix, self.scalar, level, level.level - coarsest + 1,
-                               damping=damping or DAMPING, galerkin=scratch)
+                               damping=damping or DAMPING, galerkin=stencil)
         except UserError:
             self.operator.destroy()
             raise
@@ -98,16 +100,6 @@ class RieszMap:
         del model
         return self.level.weighted_stencil(*weights)
 
-    def _assemble(self, stencil: tuple) -> PETSc.Mat:
-        """The stencil (lo, shape, values) into the operator's rows and the level's scratch
-        matrix (returned, for the coarse levels).  Collective."""
-        self.operator.set_rows(*stencil)
-        scratch = self.level.scratch_matrix()
-        scratch.zeroEntries()
-        self.level.add_stencil(scratch, *stencil)
-        scratch.assemble()
-        return scratch
-
     def update(self, model, consume: bool = False) -> None:
         """scale R + M[m] + K[s] with a new model (m, s) (or the function of
         :meth:`_stencil`), and the V-cycle's coarse levels from it (set up again on the next
@@ -115,10 +107,9 @@ class RieszMap:
         Galerkin products.  Collective."""
         stencil = self._stencil(model, consume)
         del model
-        scratch = self._assemble(stencil)
-        del stencil
+        self.operator.set_rows(*stencil)
         self.ksp.setOperators(self.scalar)
-        galerkin_levels(self.ksp.getPC(), scratch, update=True)
+        stencil_levels(self.ksp.getPC(), self.level, stencil, update=True)
 
     def apply(self, dual: PETSc.Vec, primal: PETSc.Vec) -> None:
         """primal = R^-1 dual."""
@@ -159,11 +150,13 @@ SAFE_DAMPING = {2: "0.475", 3: "0.2375"}
 
 def _vcycle(prefix: str, operator: PETSc.Mat, level: Level, levels: int, dof: int = 1,
             smoother: str = "jacobi", damping: dict = DAMPING,
-            galerkin: PETSc.Mat | None = None) -> PETSc.KSP:
+            galerkin: PETSc.Mat | tuple | None = None) -> PETSc.KSP:
     """One multigrid V-cycle for ``operator`` (on dof-``dof`` fields of ``level``) with the
     level's shared interpolations (:meth:`Level.interpolations`).  Collective.
 
-    The coarse operators are Galerkin's, P^T A P level by level (:func:`galerkin_levels`).
+    The coarse operators are Galerkin's, P^T A P level by level: of ``galerkin`` (default
+    the operator) as a matrix (:func:`galerkin_levels`) or as the stencil (lo, shape, values)
+    of the rank's owned cells (:func:`stencil_levels`).
     The smoothers of the levels exist only once PCMG is set up: their defaults are given as
     options.  Smoothers that do not depend on the partition (parallel SOR is block-local,
     and Chebyshev estimates eigenvalues from a random right-hand side), so that the descent directions are the same on any number of ranks:
@@ -188,7 +181,10 @@ def _vcycle(prefix: str, operator: PETSc.Mat, level: Level, levels: int, dof: in
         # after the options: -<prefix>pc_mg_levels may have changed the number of levels
         for k, interpolation in enumerate(level.interpolations(pc.getMGLevels(), dof)):
             pc.setMGInterpolation(k + 1, interpolation)
-        galerkin_levels(pc, operator if galerkin is None else galerkin)
+        if isinstance(galerkin, tuple):
+            stencil_levels(pc, level, galerkin)
+        else:
+            galerkin_levels(pc, operator if galerkin is None else galerkin)
         set_up(ksp, prefix)
     if operator.getType() == PETSc.Mat.Type.PYTHON:  # a StencilOperator: no entries
         kind = pc.getMGSmoother(pc.getMGLevels() - 1).getPC().getType()
@@ -223,6 +219,33 @@ def galerkin_levels(pc: PETSc.PC, operator: PETSc.Mat, update: bool = False) -> 
         smoother.setOperators(coarse)  # the smoother's PC is set up again on the next solve
         product.destroy()
         fine = coarse
+
+
+def stencil_levels(pc: PETSc.PC, level: Level, stencil: tuple, update: bool = False) -> None:
+    """Give the coarser levels of a scalar V-cycle on ``level`` the Galerkin operators of
+    the fine operator whose owned cells' part is ``stencil`` (lo, shape, values), computed
+    from the stencils level by level (``kernels.galerkin``) and assembled on the coarse
+    DMDAs of the level's interpolations (``update``: into the levels' matrices of the first
+    set-up, as :func:`galerkin_levels`).  Neither the fine matrix nor PETSc's triple
+    product: the same operators to rounding.  Collective."""
+    levels = pc.getMGLevels()
+    grids = level.coarse_grids(levels)
+    lo, shape, values = stencil
+    n = level.n
+    for k in range(levels - 1, 0, -1):
+        lo, shape, values = galerkin_stencil(lo, shape, values, n)
+        n = (n - 1) // 2 + 1
+        smoother = pc.getMGSmoother(k - 1)
+        grid = grids[k - 1]
+        if update:
+            coarse, _ = smoother.getOperators()
+            coarse.zeroEntries()
+        else:
+            coarse = grid.da.createMat()
+            coarse.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+        grid.add_stencil(coarse, lo, shape, values)
+        coarse.assemble()  # new values: the smoother's PC is set up again on the next solve
+        smoother.setOperators(coarse)
 
 
 class CoupledModel:
