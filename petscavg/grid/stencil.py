@@ -67,10 +67,14 @@ class StencilOperator:
     def set_box(self, lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray) -> None:
         """The operator whose rank's part is the ``stencil`` (box nodes, 3^d) of any node box
         [lo, lo + shape), also one that reaches beyond the ghosts (the v-system's: the
-        targets Phi_i(x_q) of a rank's cells lie anywhere): the ranks' parts added by one
-        scatter of the box's rows (block size 3^d) onto their owners, the diagonal the
-        centre entries as they are (no rounding unless the rows are of single precision).
-        Collective."""
+        targets Phi_i(x_q) of a rank's cells lie anywhere): :meth:`box_rows` then
+        :meth:`set_node_rows`.  Collective."""
+        self.set_node_rows(self.box_rows(lo, shape, stencil))
+
+    def box_rows(self, lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray) -> np.ndarray:
+        """The rows (owned nodes, 3^d) of the operator whose rank's part is the ``stencil``
+        of the box [lo, lo + shape): the ranks' parts added by one scatter of the box's rows
+        (block size 3^d) onto their owners.  Collective."""
         lev = self.level
         ns = self.rows.shape[1]
         index = lev.box_index(lo, shape).ravel()
@@ -90,12 +94,26 @@ class StencilOperator:
                         mode=PETSc.Scatter.Mode.FORWARD)
         for obj in (scatter, sources, targets, source, target):
             obj.destroy()
+        return owned
+
+    def set_node_rows(self, owned: np.ndarray) -> None:
+        """The operator of the rows (owned nodes, 3^d) of :meth:`box_rows`, in the operator's
+        own layout (the caller lets go of ``owned``: with the box's stencil freed before,
+        the v-step holds two copies of the rows at most), the diagonal the centre entries
+        as they are (no rounding unless the rows are of single precision).  Collective
+        (the state)."""
         self.diagonal.setArray(owned[:, self._centre])
-        lines, _, nx = self._lines
+        lines, ns, nx = self._lines
+        if self.rows.shape != self._lines:  # let go of by release()
+            self.rows = np.empty(self._lines, dtype=self.rows.dtype)
         self.rows[...] = owned.reshape(lines, nx, ns).transpose(0, 2, 1)
-        del owned
         self.rows[:, self._centre] = 0.0
         self.mat.assemble()
+
+    def release(self) -> None:
+        """Let go of the rows until the next :meth:`set_node_rows` (the v-system's between
+        v-steps: 216 bytes per node in 3D that the descents can use).  Not collective."""
+        self.rows = np.empty((0,) + self._lines[1:], dtype=self.rows.dtype)
 
     def eliminate_boundary(self, b: PETSc.Vec, value: float = 1.0) -> None:
         """Impose ``value`` on the grid's boundary nodes as ``MatZeroRowsColumns`` does

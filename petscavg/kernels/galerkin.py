@@ -14,8 +14,9 @@ its owned cells, over their node box, ``Level.weighted_stencil``) over the coars
 box's nodes are interpolated from, and the ranks' parts are added where the coarse operator
 is assembled (``Level.add_stencil``): the same operator as PETSc's parallel triple product
 (MatPtAP) of the assembled fine matrix, without that matrix and without the product's
-intermediate data, from one pass over the stencil.  The next coarser level is computed from
-this coarse part in the same way, so each rank goes down the hierarchy on its own part.
+intermediate data (:func:`galerkin_stencil`: one pass per axis).  The next coarser level is
+computed from this coarse part in the same way, so each rank goes down the hierarchy on its
+own part.
 
 Layout as in ``fem.py``: box nodes x fastest, offset index o = sum_k (o_k + 1) 3^k.  2D
 boxes are given with a third axis of one node.

@@ -402,9 +402,12 @@ class LevelProblem(HessianModels):
             del ghosted
             if matrix:
                 lev.add_stencil(A, lo, shape, stencil, radius=radius)
-            else:
-                A.set_box(lo, shape, stencil)
-            del stencil
+                del stencil
+            else:  # the box's stencil freed before the rows are laid out
+                owned = A.box_rows(lo, shape, stencil)
+                del stencil
+                A.set_node_rows(owned)
+                del owned
             rows = lev.box_index(lo, shape).ravel().astype(PETSc.IntType)
             b.setValues(rows, rhs, addv=PETSc.InsertMode.ADD_VALUES)
         if matrix:

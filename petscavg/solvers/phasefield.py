@@ -76,6 +76,8 @@ class PhaseFieldSolver:
         self.ksp.setInitialGuessNonzero(True)
         set_up(self.ksp, "v_")  # an option its PC cannot take: one line, not a traceback
         self.ksp.solve(self.b, V)
+        if isinstance(self.A, StencilOperator):
+            self.A.release()  # until the next v-step
         event("v-solve").end()
         self.iterations = check_ksp(self.ksp, "phase-field system (-v_)")
         return self.iterations
