@@ -20,9 +20,11 @@ smoothers), and each ``set_rows`` raises the matrix's state so that the precondi
 built on it are set up again.
 
 The phase-field system is one in double precision (``dtype=float``, 216 bytes per node in 3D
-against 330): its rows are set by :meth:`StencilOperator.set_box` from a stencil over any
-box (the targets of a rank's deformed cells reach beyond its ghosts), its boundary rows and
-columns eliminated by :meth:`StencilOperator.eliminate_boundary` as MatZeroRowsColumns does.
+against 330), its rows stored node after node (``by_node``: as the scatter of
+:meth:`StencilOperator.box_rows` leaves them, from a stencil over any box, since the targets
+of a rank's deformed cells reach beyond its ghosts; applied by ``kernels.fem.node_rows_apply``)
+and only during a v-step (:meth:`StencilOperator.release`); its boundary rows and columns are
+eliminated by :meth:`StencilOperator.eliminate_boundary` as MatZeroRowsColumns does.
 """
 
 from __future__ import annotations
@@ -30,7 +32,8 @@ from __future__ import annotations
 import numpy as np
 from petsc4py import PETSc
 
-from ..kernels.fem import stencil_apply
+from ..kernels import buffers
+from ..kernels.fem import node_rows_apply, stencil_apply
 from .level import Level
 from .numbering import stencil_offsets
 
@@ -38,8 +41,9 @@ from .numbering import stencil_offsets
 class StencilOperator:
     """y = A x for a scalar operator of ``level`` given by :meth:`set_rows`.  Collective."""
 
-    def __init__(self, level: Level, dtype=np.float32):
+    def __init__(self, level: Level, dtype=np.float32, by_node: bool = False):
         self.level = level
+        self.by_node = by_node
         d = level.dim
         self._centre = (3**d - 1) // 2
         gs = [s for s, _ in level.ghost_ranges]
@@ -50,8 +54,10 @@ class StencilOperator:
         self._x = level.da.createLocalVec()
         self.diagonal = level.da.createGlobalVec()
         self._lines = (int(np.prod(self._owned[1:])), 3**d, int(self._owned[0]))
-        self.rows = np.zeros(self._lines, dtype=dtype)
         n = self.diagonal.getLocalSize()
+        # by_node: (owned nodes, 3^d), set by set_node_rows alone; else line by line
+        self.rows = (np.zeros((0, 3**d), dtype=dtype) if by_node
+                     else buffers.zeros(self._lines, dtype=dtype))
         self.mat = PETSc.Mat().createPython(((n, None), (n, None)), _Context(self),
                                             comm=level.comm)
         self.mat.setUp()
@@ -80,7 +86,7 @@ class StencilOperator:
         index = lev.box_index(lo, shape).ravel()
         inside = np.flatnonzero(index >= 0)
         nodes = self.diagonal.getLocalSize()
-        owned = np.zeros((nodes, ns))
+        owned = buffers.zeros((nodes, ns))
         source = PETSc.Vec().createWithArray(np.ascontiguousarray(stencil, dtype=float).ravel(),
                                              bsize=ns, comm=PETSc.COMM_SELF)
         target = PETSc.Vec().createWithArray(owned.ravel(), size=(nodes * ns, PETSc.DECIDE),
@@ -97,23 +103,29 @@ class StencilOperator:
         return owned
 
     def set_node_rows(self, owned: np.ndarray) -> None:
-        """The operator of the rows (owned nodes, 3^d) of :meth:`box_rows`, in the operator's
-        own layout (the caller lets go of ``owned``: with the box's stencil freed before,
-        the v-step holds two copies of the rows at most), the diagonal the centre entries
-        as they are (no rounding unless the rows are of single precision).  Collective
-        (the state)."""
+        """The operator of the rows (owned nodes, 3^d) of :meth:`box_rows`, the diagonal
+        the centre entries as they are (no rounding unless the rows are of single
+        precision): ``by_node``, ``owned`` itself (of the rows' dtype; the caller lets go
+        of it), else copied into the operator's lines.  Collective (the state)."""
         self.diagonal.setArray(owned[:, self._centre])
-        lines, ns, nx = self._lines
-        if self.rows.shape != self._lines:  # let go of by release()
-            self.rows = np.empty(self._lines, dtype=self.rows.dtype)
-        self.rows[...] = owned.reshape(lines, nx, ns).transpose(0, 2, 1)
+        if self.by_node:
+            self.rows = owned.astype(self.rows.dtype, copy=False)
+        else:
+            lines, ns, nx = self._lines
+            self.rows[...] = owned.reshape(lines, nx, ns).transpose(0, 2, 1)
         self.rows[:, self._centre] = 0.0
         self.mat.assemble()
 
     def release(self) -> None:
-        """Let go of the rows until the next :meth:`set_node_rows` (the v-system's between
-        v-steps: 216 bytes per node in 3D that the descents can use).  Not collective."""
-        self.rows = np.empty((0,) + self._lines[1:], dtype=self.rows.dtype)
+        """Let go of the rows (``by_node``) until the next :meth:`set_node_rows` (the
+        v-system's between v-steps: 216 bytes per node in 3D).  Not collective."""
+        if self.by_node:
+            self.rows = np.zeros((0, self.rows.shape[1]), dtype=self.rows.dtype)
+
+    def _entries(self, o: int) -> np.ndarray:
+        """A view (lines, nodes per line) of the entries at offset o of the owned rows."""
+        lines, _, nx = self._lines
+        return self.rows[:, o].reshape(lines, nx) if self.by_node else self.rows[:, o]
 
     def eliminate_boundary(self, b: PETSc.Vec, value: float = 1.0) -> None:
         """Impose ``value`` on the grid's boundary nodes as ``MatZeroRowsColumns`` does
@@ -141,7 +153,7 @@ class StencilOperator:
                 if o == self._centre:
                     continue
                 towards = on_boundary(offset) & ~row
-                entry = self.rows[:, o]
+                entry = self._entries(o)
                 rhs[towards] -= value * entry[towards]
                 entry[towards | row] = 0.0
             rhs[row] = value
@@ -155,7 +167,8 @@ class StencilOperator:
         lev = self.level
         lo, shape = lev.owned_box()
         ns = self.rows.shape[1]
-        stencil = self.rows.transpose(0, 2, 1).reshape(-1, ns).astype(float)
+        stencil = (self.rows.astype(float) if self.by_node
+                   else self.rows.transpose(0, 2, 1).reshape(-1, ns).astype(float))
         stencil[:, self._centre] = self.diagonal.getArray(readonly=True)
         mat = lev.da.createMat()
         lev.add_stencil(mat, lo, shape, stencil)
@@ -167,8 +180,9 @@ class StencilOperator:
         self.level.da.globalToLocal(x, self._x)
         xg = self._x.getArray(readonly=True)
         with y as out:
-            stencil_apply(self.rows, self.diagonal.getArray(readonly=True), xg, self._ghost,
-                          self._start, self._owned, out)
+            apply = node_rows_apply if self.by_node else stencil_apply
+            apply(self.rows, self.diagonal.getArray(readonly=True), xg, self._ghost,
+                  self._start, self._owned, out)
 
     def destroy(self) -> None:
         for obj in (self.mat, self._x, self.diagonal):

@@ -28,7 +28,7 @@ from ..grid.level import Level
 from ..grid.stencil import StencilOperator
 from .hessians import HessianModels
 from ..errors import UserError
-from ..kernels import assembly, smooth
+from ..kernels import assembly, buffers, smooth
 from ..kernels.corners import corner_volume, fold_cells, lowest_det_of
 from ..kernels.fem import element_quadratic
 from ..kernels.quadrature import reference_matrices
@@ -345,7 +345,8 @@ class LevelProblem(HessianModels):
         scatter, where inserting the 3^d entries of each node into a matrix cost more than
         the kernels).  Collective."""
         if rows and not self.c1:
-            return StencilOperator(self.level, dtype=float), self.level.da.createGlobalVec()
+            return (StencilOperator(self.level, dtype=float, by_node=True),
+                    self.level.da.createGlobalVec())
         if self.c1:
             wide = self.level.da.duplicate(stencil_width=2)
             A = wide.createMat()
@@ -385,7 +386,7 @@ class LevelProblem(HessianModels):
         if boxes:
             lo = np.min([first for first, _ in boxes], axis=0)
             shape = np.max([last for _, last in boxes], axis=0) - lo + 1
-            stencil = np.zeros((int(np.prod(shape)), (2 * radius + 1)**d))
+            stencil = buffers.zeros((int(np.prod(shape)), (2 * radius + 1)**d))
             rhs = np.zeros(int(np.prod(shape)))
             if not self.c1:
                 lev.add_element_stencil(self.params.mu * self.length_element, lo, shape, stencil)
