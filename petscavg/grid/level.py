@@ -16,7 +16,6 @@ from typing import Optional
 import numpy as np
 from petsc4py import PETSc
 
-from ..kernels import buffers
 from ..kernels.fem import add_element_stencil, stencil_layout, weighted_stencil
 from ..kernels.quadrature import corners, gauss_rule, q1_basis, reference_matrices
 from .numbering import Grid
@@ -163,7 +162,7 @@ class Level(Grid):
     def _element_stencil(self, element: np.ndarray) -> tuple:
         """Stencil of a constant element matrix summed over the owned cells."""
         lo, shape = self.cell_box()
-        stencil = buffers.zeros((int(np.prod(shape)), 3**self.dim))
+        stencil = np.zeros((int(np.prod(shape)), 3**self.dim))
         self.add_element_stencil(element, lo, shape, stencil)
         return lo, shape, stencil
 

@@ -32,7 +32,6 @@ from __future__ import annotations
 import numpy as np
 from petsc4py import PETSc
 
-from ..kernels import buffers
 from ..kernels.fem import node_rows_apply, stencil_apply
 from .level import Level
 from .numbering import stencil_offsets
@@ -57,7 +56,7 @@ class StencilOperator:
         n = self.diagonal.getLocalSize()
         # by_node: (owned nodes, 3^d), set by set_node_rows alone; else line by line
         self.rows = (np.zeros((0, 3**d), dtype=dtype) if by_node
-                     else buffers.zeros(self._lines, dtype=dtype))
+                     else np.zeros(self._lines, dtype=dtype))
         self.mat = PETSc.Mat().createPython(((n, None), (n, None)), _Context(self),
                                             comm=level.comm)
         self.mat.setUp()
@@ -86,7 +85,7 @@ class StencilOperator:
         index = lev.box_index(lo, shape).ravel()
         inside = np.flatnonzero(index >= 0)
         nodes = self.diagonal.getLocalSize()
-        owned = buffers.zeros((nodes, ns))
+        owned = np.zeros((nodes, ns))
         source = PETSc.Vec().createWithArray(np.ascontiguousarray(stencil, dtype=float).ravel(),
                                              bsize=ns, comm=PETSc.COMM_SELF)
         target = PETSc.Vec().createWithArray(owned.ravel(), size=(nodes * ns, PETSc.DECIDE),

@@ -20,7 +20,6 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from . import buffers
 from .quadrature import corners
 
 _OPTS = dict(cache=True, error_model="numpy")
@@ -222,7 +221,7 @@ def weighted_stencil(mass_weight: np.ndarray, stiff_weight: np.ndarray, wq: np.n
     stiff_weight = np.ascontiguousarray(np.broadcast_to(stiff_weight, (ncell, nq)), dtype=float)
     cell_row, corner_row, offset = stencil_layout(cell_index, lo, shape)
     wnn, wgg = point_element_matrices(wq, N, dN)
-    stencil = buffers.zeros((int(np.prod(shape)), 3**dim))
+    stencil = np.zeros((int(np.prod(shape)), 3**dim))
     _weighted_stencil(mass_weight, stiff_weight, wnn, wgg, cell_row, corner_row, offset,
                       stencil)
     return stencil

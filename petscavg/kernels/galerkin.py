@@ -27,8 +27,6 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from . import buffers
-
 _OPTS = dict(cache=True, error_model="numpy")
 
 
@@ -62,7 +60,7 @@ def galerkin_stencil(lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray,
         clo, cshape = box_lo.copy(), box_shape.copy()
         clo[axis], cshape[axis] = (a[0] for a in coarse_box(box_lo[axis:axis + 1],
                                                             box_shape[axis:axis + 1]))
-        coarse = buffers.zeros((int(np.prod(cshape)), values.shape[1]))
+        coarse = np.zeros((int(np.prod(cshape)), values.shape[1]))
         _coarsen_axis(box_lo, box_shape, values, n, axis, clo, cshape, coarse)
         box_lo, box_shape, values = clo, cshape, coarse
     return box_lo[:d], box_shape[:d], values

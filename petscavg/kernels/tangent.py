@@ -23,7 +23,6 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from . import buffers
 from .elasticity import _ipow, exponent_code
 from .fem import point_element_matrices, stencil_layout
 
@@ -482,7 +481,7 @@ def model_stencil(ug, v_nodes: np.ndarray, chi_nodes: np.ndarray, corner: np.nda
     material = (a1, a2, a3, 0.5 * p, 0.5 * q, r, s, exponent_code(r), exponent_code(s))
     nq, nc = N.shape
     wnn, wgg = (w.reshape(nq, nc * nc) for w in point_element_matrices(wq, N, dN))
-    stencil = buffers.zeros((int(np.prod(shape)), 3**dim))
+    stencil = np.zeros((int(np.prod(shape)), 3**dim))
     trace = ug is not None
     u = (np.ascontiguousarray(ug, dtype=float) if trace else np.zeros((1, dim)))
     NT = np.ascontiguousarray(N.T)

@@ -28,7 +28,7 @@ from ..grid.level import Level
 from ..grid.stencil import StencilOperator
 from .hessians import HessianModels
 from ..errors import UserError
-from ..kernels import assembly, buffers, smooth
+from ..kernels import assembly, smooth
 from ..kernels.corners import corner_volume, fold_cells, lowest_det_of
 from ..kernels.fem import element_quadratic
 from ..kernels.quadrature import reference_matrices
@@ -386,7 +386,7 @@ class LevelProblem(HessianModels):
         if boxes:
             lo = np.min([first for first, _ in boxes], axis=0)
             shape = np.max([last for _, last in boxes], axis=0) - lo + 1
-            stencil = buffers.zeros((int(np.prod(shape)), (2 * radius + 1)**d))
+            stencil = np.zeros((int(np.prod(shape)), (2 * radius + 1)**d))
             rhs = np.zeros(int(np.prod(shape)))
             if not self.c1:
                 lev.add_element_stencil(self.params.mu * self.length_element, lo, shape, stencil)
