@@ -107,3 +107,23 @@ def test_every_coarse_level_of_a_model_is_petscs_triple_product(d):
         fine.destroy()
     model.destroy()
     lev.destroy()
+
+
+def test_a_v_cycle_of_one_level_has_no_coarse_levels_to_compute():
+    """With the coarsest level the level itself (PCMG of one level, as -help sets one up),
+    there is nothing to coarsen: the set-up and a renewal go through and the map gives a
+    finite, nonzero field (before, the coarse grids of no coarse level raised a KeyError
+    and -help failed)."""
+    lev = create_hierarchy(PETSc.COMM_WORLD, 2, 3, 3)[-1]
+    riesz = RieszMap(lev, 0.05, coarsest=lev.level)
+    assert riesz.ksp.getPC().getMGLevels() == 1
+    assert lev.coarse_grids(1) == []
+    riesz.update((1.0, 0.0))
+    b = lev.dav.createGlobalVec()
+    b.set(1.0)
+    x = b.duplicate()
+    riesz.apply(b, x)
+    assert np.all(np.isfinite(x.getArray())) and x.norm() > 0
+    for obj in (b, x, riesz):
+        obj.destroy()
+    lev.destroy()

@@ -253,6 +253,8 @@ class Level(Grid):
         """The numberings of the DMDAs of :meth:`interpolations` (``levels`` levels, dof 1)
         below this level, coarsest first: where the V-cycles' Galerkin operators computed
         from stencils (``kernels.galerkin``) are assembled.  Collective on first use."""
+        if levels <= 1:
+            return []
         self.interpolations(levels, 1)
         dms, _ = self._interpolations[1]
         return [Grid(dm) for dm in dms[len(dms) - (levels - 1):]]

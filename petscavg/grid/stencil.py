@@ -20,11 +20,11 @@ smoothers), and each ``set_rows`` raises the matrix's state so that the precondi
 built on it are set up again.
 
 The phase-field system is one in double precision (``dtype=float``, 216 bytes per node in 3D
-against 330), its rows stored node after node (``by_node``: as the scatter of
-:meth:`StencilOperator.box_rows` leaves them, from a stencil over any box, since the targets
-of a rank's deformed cells reach beyond its ghosts; applied by ``kernels.fem.node_rows_apply``)
-and only during a v-step (:meth:`StencilOperator.release`); its boundary rows and columns are
-eliminated by :meth:`StencilOperator.eliminate_boundary` as MatZeroRowsColumns does.
+against 330), held only during a v-step (:meth:`StencilOperator.release`): its rows come
+from a stencil over any box by one scatter (:meth:`StencilOperator.box_rows`; the targets of
+a rank's deformed cells reach beyond its ghosts) and are laid out in lines
+(:meth:`StencilOperator.set_node_rows`); its boundary rows and columns are eliminated by
+:meth:`StencilOperator.eliminate_boundary` as MatZeroRowsColumns does.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 from petsc4py import PETSc
 
-from ..kernels.fem import node_rows_apply, stencil_apply
+from ..kernels.fem import stencil_apply
 from .level import Level
 from .numbering import stencil_offsets
 
@@ -40,9 +40,8 @@ from .numbering import stencil_offsets
 class StencilOperator:
     """y = A x for a scalar operator of ``level`` given by :meth:`set_rows`.  Collective."""
 
-    def __init__(self, level: Level, dtype=np.float32, by_node: bool = False):
+    def __init__(self, level: Level, dtype=np.float32):
         self.level = level
-        self.by_node = by_node
         d = level.dim
         self._centre = (3**d - 1) // 2
         gs = [s for s, _ in level.ghost_ranges]
@@ -54,9 +53,7 @@ class StencilOperator:
         self.diagonal = level.da.createGlobalVec()
         self._lines = (int(np.prod(self._owned[1:])), 3**d, int(self._owned[0]))
         n = self.diagonal.getLocalSize()
-        # by_node: (owned nodes, 3^d), set by set_node_rows alone; else line by line
-        self.rows = (np.zeros((0, 3**d), dtype=dtype) if by_node
-                     else np.zeros(self._lines, dtype=dtype))
+        self.rows = np.zeros(self._lines, dtype=dtype)
         self.mat = PETSc.Mat().createPython(((n, None), (n, None)), _Context(self),
                                             comm=level.comm)
         self.mat.setUp()
@@ -69,17 +66,12 @@ class StencilOperator:
         self.diagonal.setArray(sums - self.rows.sum(axis=1, dtype=np.float64).ravel())
         self.mat.assemble()  # a new state: the PCs on it are set up again
 
-    def set_box(self, lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray) -> None:
-        """The operator whose rank's part is the ``stencil`` (box nodes, 3^d) of any node box
-        [lo, lo + shape), also one that reaches beyond the ghosts (the v-system's: the
-        targets Phi_i(x_q) of a rank's cells lie anywhere): :meth:`box_rows` then
-        :meth:`set_node_rows`.  Collective."""
-        self.set_node_rows(self.box_rows(lo, shape, stencil))
-
     def box_rows(self, lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray) -> np.ndarray:
         """The rows (owned nodes, 3^d) of the operator whose rank's part is the ``stencil``
-        of the box [lo, lo + shape): the ranks' parts added by one scatter of the box's rows
-        (block size 3^d) onto their owners.  Collective."""
+        (box nodes, 3^d) of any node box [lo, lo + shape), also one that reaches beyond the
+        ghosts (the v-system's: the targets Phi_i(x_q) of a rank's cells lie anywhere): the
+        ranks' parts added by one scatter of the box's rows (block size 3^d) onto their
+        owners; for :meth:`set_node_rows`.  Collective."""
         lev = self.level
         ns = self.rows.shape[1]
         index = lev.box_index(lo, shape).ravel()
@@ -102,29 +94,23 @@ class StencilOperator:
         return owned
 
     def set_node_rows(self, owned: np.ndarray) -> None:
-        """The operator of the rows (owned nodes, 3^d) of :meth:`box_rows`, the diagonal
-        the centre entries as they are (no rounding unless the rows are of single
-        precision): ``by_node``, ``owned`` itself (of the rows' dtype; the caller lets go
-        of it), else copied into the operator's lines.  Collective (the state)."""
+        """The operator of the rows (owned nodes, 3^d) of :meth:`box_rows`, copied into its
+        lines (the caller lets go of ``owned``: with the box's stencil freed before, the
+        v-step holds two copies of the rows at most; in lines their apply is a third faster
+        than node after node, measured at 65^3), the diagonal the centre entries as they are
+        (no rounding unless the rows are of single precision).  Collective (the state)."""
         self.diagonal.setArray(owned[:, self._centre])
-        if self.by_node:
-            self.rows = owned.astype(self.rows.dtype, copy=False)
-        else:
-            lines, ns, nx = self._lines
-            self.rows[...] = owned.reshape(lines, nx, ns).transpose(0, 2, 1)
+        lines, ns, nx = self._lines
+        if self.rows.shape != self._lines:  # let go of by release()
+            self.rows = np.empty(self._lines, dtype=self.rows.dtype)
+        self.rows[...] = owned.reshape(lines, nx, ns).transpose(0, 2, 1)
         self.rows[:, self._centre] = 0.0
         self.mat.assemble()
 
     def release(self) -> None:
-        """Let go of the rows (``by_node``) until the next :meth:`set_node_rows` (the
-        v-system's between v-steps: 216 bytes per node in 3D).  Not collective."""
-        if self.by_node:
-            self.rows = np.zeros((0, self.rows.shape[1]), dtype=self.rows.dtype)
-
-    def _entries(self, o: int) -> np.ndarray:
-        """A view (lines, nodes per line) of the entries at offset o of the owned rows."""
-        lines, _, nx = self._lines
-        return self.rows[:, o].reshape(lines, nx) if self.by_node else self.rows[:, o]
+        """Let go of the rows until the next :meth:`set_node_rows` (the v-system's between
+        v-steps: 216 bytes per node in 3D).  Not collective."""
+        self.rows = np.zeros((0,) + self._lines[1:], dtype=self.rows.dtype)
 
     def eliminate_boundary(self, b: PETSc.Vec, value: float = 1.0) -> None:
         """Impose ``value`` on the grid's boundary nodes as ``MatZeroRowsColumns`` does
@@ -152,7 +138,7 @@ class StencilOperator:
                 if o == self._centre:
                     continue
                 towards = on_boundary(offset) & ~row
-                entry = self._entries(o)
+                entry = self.rows[:, o]
                 rhs[towards] -= value * entry[towards]
                 entry[towards | row] = 0.0
             rhs[row] = value
@@ -166,8 +152,7 @@ class StencilOperator:
         lev = self.level
         lo, shape = lev.owned_box()
         ns = self.rows.shape[1]
-        stencil = (self.rows.astype(float) if self.by_node
-                   else self.rows.transpose(0, 2, 1).reshape(-1, ns).astype(float))
+        stencil = self.rows.transpose(0, 2, 1).reshape(-1, ns).astype(float)
         stencil[:, self._centre] = self.diagonal.getArray(readonly=True)
         mat = lev.da.createMat()
         lev.add_stencil(mat, lo, shape, stencil)
@@ -179,9 +164,8 @@ class StencilOperator:
         self.level.da.globalToLocal(x, self._x)
         xg = self._x.getArray(readonly=True)
         with y as out:
-            apply = node_rows_apply if self.by_node else stencil_apply
-            apply(self.rows, self.diagonal.getArray(readonly=True), xg, self._ghost,
-                  self._start, self._owned, out)
+            stencil_apply(self.rows, self.diagonal.getArray(readonly=True), xg, self._ghost,
+                          self._start, self._owned, out)
 
     def destroy(self) -> None:
         for obj in (self.mat, self._x, self.diagonal):

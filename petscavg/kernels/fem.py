@@ -108,57 +108,6 @@ def stencil_apply(rows, diagonal, x, ghost_shape, start, owned_shape, y):
 
 
 @njit(**_OPTS)
-def node_rows_apply(rows, diagonal, x, ghost_shape, start, owned_shape, y):
-    """y = A x as :func:`stencil_apply`, the rows stored node after node (``rows`` (owned
-    nodes, 3^d), each node's entries one after the other: the layout in which a scatter of
-    block size 3^d leaves them, so that the v-system needs no second copy of them).  Node
-    by node along each line, the products of a node summed in the order of the offsets
-    after the diagonal's (as :func:`stencil_apply` does: the same numbers bit for bit);
-    the nodes whose neighbours all exist without a test per entry."""
-    ns = rows.shape[1]
-    centre = (ns - 1) // 2
-    gx, gy, gz = ghost_shape[0], ghost_shape[1], ghost_shape[2]
-    ox, oy, oz = owned_shape[0], owned_shape[1], owned_shape[2]
-    shift = np.empty(ns, dtype=np.int64)
-    first = np.empty(ns, dtype=np.int64)
-    last = np.empty(ns, dtype=np.int64)
-    for k in range(oz):
-        ck = start[2] + k
-        for j in range(oy):
-            cj = start[1] + j
-            r0 = ox * (j + oy * k)
-            base = start[0] + gx * (cj + gy * ck)
-            lo, hi = 0, ox  # the nodes of the line whose neighbours all exist
-            for o in range(ns):
-                dx, dy = o % 3 - 1, (o // 3) % 3 - 1
-                dz = o // 9 - 1 if ns == 27 else 0
-                shift[o] = dx + gx * (dy + gy * dz)
-                if not (0 <= cj + dy < gy and 0 <= ck + dz < gz) or o == centre:
-                    first[o], last[o] = 0, 0
-                    if o != centre:
-                        lo, hi = ox, ox
-                else:
-                    first[o] = 1 if start[0] + dx < 0 else 0
-                    last[o] = ox - 1 if start[0] + ox - 1 + dx > gx - 1 else ox
-                    lo = max(lo, first[o])
-                    hi = min(hi, last[o])
-            for i in range(ox):
-                r = r0 + i
-                c = base + i
-                acc = diagonal[r] * x[c]
-                if lo <= i < hi:
-                    for o in range(centre):
-                        acc += rows[r, o] * x[c + shift[o]]
-                    for o in range(centre + 1, ns):
-                        acc += rows[r, o] * x[c + shift[o]]
-                else:
-                    for o in range(ns):
-                        if first[o] <= i < last[o]:
-                            acc += rows[r, o] * x[c + shift[o]]
-                y[r] = acc
-
-
-@njit(**_OPTS)
 def add_element_stencil(element, cell_row, corner_row, offset, stencil):
     """stencil[corner a of cell e, offset(a, b)] += element[a, b] for every cell (the
     layout of :func:`stencil_layout`)."""

@@ -345,8 +345,7 @@ class LevelProblem(HessianModels):
         scatter, where inserting the 3^d entries of each node into a matrix cost more than
         the kernels).  Collective."""
         if rows and not self.c1:
-            return (StencilOperator(self.level, dtype=float, by_node=True),
-                    self.level.da.createGlobalVec())
+            return StencilOperator(self.level, dtype=float), self.level.da.createGlobalVec()
         if self.c1:
             wide = self.level.da.duplicate(stencil_width=2)
             A = wide.createMat()

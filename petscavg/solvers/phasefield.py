@@ -4,9 +4,10 @@ For fixed deformations the energy (4.2) is quadratic in V with the SPD matrix of
 ``LevelProblem.vsystem``; one KSP solve (prefix ``v_``, default CG + Jacobi: the matrix is
 dominated by mass-like terms, so the iteration count does not grow with the resolution).
 With Jacobi (or no preconditioner) the system is not a matrix but the rows of the owned
-nodes in double precision (``grid.stencil.StencilOperator.set_box``: one scatter, no
-insertion of 3^d entries per node); a ``-v_pc_type`` that needs the entries gets the
-assembled matrix (the level's scratch matrix).
+nodes in double precision, node after node, during the v-step alone
+(``grid.stencil.StencilOperator.box_rows``: one scatter, no insertion of 3^d entries per
+node); a ``-v_pc_type`` that needs the entries gets the assembled matrix (the level's
+scratch matrix).
 
 V is extended by 1 outside Omega (the paper).  With ``-average_boundary one`` (default) V = 1
 is also imposed on the boundary nodes (rows and columns eliminated, the system stays SPD), so
@@ -48,28 +49,26 @@ class PhaseFieldSolver:
         rows = self.ksp.getPC().getType() in ROWS_PRECONDITIONERS
         self.A, self.b = problem.create_vsystem(rows=rows)
         self.operator = self.A.mat if isinstance(self.A, StencilOperator) else self.A
-        self.boundary_rows = None
-        if boundary == "one":
+        self.boundary = boundary == "one"  # V = 1 imposed on the boundary nodes
+        self.boundary_rows = None  # ... their rows of the matrix
+        if self.boundary and isinstance(self.A, PETSc.Mat):
+            lev = problem.level
+            nodes = lev.box_nodes(*lev.owned_box())  # natural indices, in the array's order
+            on = np.any((nodes == 0) | (nodes == lev.n - 1), axis=1)
+            start = self.A.getOwnershipRange()[0]
+            self.boundary_rows = (start + np.flatnonzero(on)).astype(PETSc.IntType)
             self._ones = self.b.duplicate()
             self._ones.set(1.0)
-            if isinstance(self.A, PETSc.Mat):
-                lev = problem.level
-                nodes = lev.box_nodes(*lev.owned_box())  # natural indices, in the array's order
-                on = np.any((nodes == 0) | (nodes == lev.n - 1), axis=1)
-                start = self.A.getOwnershipRange()[0]
-                self.boundary_rows = (start + np.flatnonzero(on)).astype(PETSc.IntType)
-            else:
-                self.boundary_rows = True
         self.iterations = 0
 
     def solve(self, displacements: list, V: PETSc.Vec) -> int:
         """V = argmin E[., displacements]; V on entry is the initial guess."""
         event("v-assembly").begin()
         self.problem.vsystem(displacements, self.A, self.b)
-        if self.boundary_rows is True:
-            self.A.eliminate_boundary(self.b)
-        elif self.boundary_rows is not None:
+        if self.boundary_rows is not None:
             self.A.zeroRowsColumns(self.boundary_rows, diag=1.0, x=self._ones, b=self.b)
+        elif self.boundary:
+            self.A.eliminate_boundary(self.b)
         event("v-assembly").end()
         event("v-solve").begin()
         self.ksp.setOperators(self.operator)

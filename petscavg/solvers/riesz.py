@@ -45,8 +45,8 @@ class RieszMap:
         self.level = level
         self.sigma = sigma
         self.scale = scale
-        # the finest level as the rows of its owned nodes, the coarser ones Galerkin's from
-        # the level's scratch matrix (grid/stencil.py)
+        # the finest level as the rows of its owned nodes (grid/stencil.py), the coarser ones
+        # Galerkin's from the same stencil (kernels/galerkin.py)
         self.operator = StencilOperator(level)
         self.scalar = self.operator.mat
         stencil = (self.level.weighted_stencil(1.0, 0.5 * sigma**2) if model is None
