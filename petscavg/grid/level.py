@@ -31,7 +31,7 @@ class Level(Grid):
         self.level = level
         self.h = 1.0 / 2**level
         sizes = da.getSizes()
-        if any(s != self.n for s in sizes):
+        if any(s != 2**level + 1 for s in sizes):  # Grid took n from the first axis
             raise ValueError(f"DMDA sizes {sizes} do not match level {level}")
         self.dav = da.duplicate(dof=self.dim)
         d = self.dim

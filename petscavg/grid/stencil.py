@@ -66,15 +66,15 @@ class StencilOperator:
         self.diagonal.setArray(sums - self.rows.sum(axis=1, dtype=np.float64).ravel())
         self.mat.assemble()  # a new state: the PCs on it are set up again
 
-    def box_rows(self, lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray) -> np.ndarray:
+    def box_rows(self, index: np.ndarray, stencil: np.ndarray) -> np.ndarray:
         """The rows (owned nodes, 3^d) of the operator whose rank's part is the ``stencil``
-        (box nodes, 3^d) of any node box [lo, lo + shape), also one that reaches beyond the
+        (box nodes, 3^d) of any node box, given by its nodes' global ``index``
+        (``Level.box_index``, flat; -1 outside the grid), also one that reaches beyond the
         ghosts (the v-system's: the targets Phi_i(x_q) of a rank's cells lie anywhere): the
         ranks' parts added by one scatter of the box's rows (block size 3^d) onto their
         owners; for :meth:`set_node_rows`.  Collective."""
         lev = self.level
         ns = self.rows.shape[1]
-        index = lev.box_index(lo, shape).ravel()
         inside = np.flatnonzero(index >= 0)
         nodes = self.diagonal.getLocalSize()
         owned = np.zeros((nodes, ns))
@@ -85,7 +85,7 @@ class StencilOperator:
         sources = PETSc.IS().createBlock(ns, inside.astype(PETSc.IntType), comm=PETSc.COMM_SELF)
         targets = PETSc.IS().createBlock(ns, index[inside].astype(PETSc.IntType),
                                          comm=PETSc.COMM_SELF)
-        del index, inside
+        del inside
         scatter = PETSc.Scatter().create(source, sources, target, targets)
         scatter.scatter(source, target, addv=PETSc.InsertMode.ADD_VALUES,
                         mode=PETSc.Scatter.Mode.FORWARD)

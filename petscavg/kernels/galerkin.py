@@ -57,9 +57,9 @@ def galerkin_stencil(lo: np.ndarray, shape: np.ndarray, stencil: np.ndarray,
     box_shape = np.array(list(shape) + [1] * pad, dtype=np.int64)
     values = np.ascontiguousarray(stencil, dtype=np.float64)
     for axis in range(d):
-        clo, cshape = box_lo.copy(), box_shape.copy()
-        clo[axis], cshape[axis] = (a[0] for a in coarse_box(box_lo[axis:axis + 1],
-                                                            box_shape[axis:axis + 1]))
+        clo, cshape = box_lo.copy(), box_shape.copy()  # coarse along this axis alone
+        coarse_lo, coarse_shape = coarse_box(box_lo, box_shape)
+        clo[axis], cshape[axis] = coarse_lo[axis], coarse_shape[axis]
         coarse = np.zeros((int(np.prod(cshape)), values.shape[1]))
         _coarsen_axis(box_lo, box_shape, values, n, axis, clo, cshape, coarse)
         box_lo, box_shape, values = clo, cshape, coarse

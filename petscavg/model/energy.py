@@ -400,16 +400,16 @@ class LevelProblem(HessianModels):
                                              self.v_nodes[i], lo, shape, d, lev.h, lev.n,
                                              scale, stencil, rhs)
             del ghosted
+            index = lev.box_index(lo, shape).ravel()  # the box's nodes, once
             if matrix:
                 lev.add_stencil(A, lo, shape, stencil, radius=radius)
                 del stencil
             else:  # the box's stencil freed before the rows are laid out
-                owned = A.box_rows(lo, shape, stencil)
+                owned = A.box_rows(index, stencil)
                 del stencil
                 A.set_node_rows(owned)
                 del owned
-            rows = lev.box_index(lo, shape).ravel().astype(PETSc.IntType)
-            b.setValues(rows, rhs, addv=PETSc.InsertMode.ADD_VALUES)
+            b.setValues(index.astype(PETSc.IntType), rhs, addv=PETSc.InsertMode.ADD_VALUES)
         if matrix:
             A.assemble()
         b.assemble()

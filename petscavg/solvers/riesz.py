@@ -231,12 +231,12 @@ def stencil_levels(pc: PETSc.PC, level: Level, stencil: tuple, update: bool = Fa
     levels = pc.getMGLevels()
     grids = level.coarse_grids(levels)
     lo, shape, values = stencil
-    n = level.n
+    n = level.n  # nodes per direction of the level being coarsened
     for k in range(levels - 1, 0, -1):
         lo, shape, values = galerkin_stencil(lo, shape, values, n)
-        n = (n - 1) // 2 + 1
         smoother = pc.getMGSmoother(k - 1)
         grid = grids[k - 1]
+        n = grid.n
         if update:
             coarse, _ = smoother.getOperators()
             coarse.zeroEntries()
